@@ -1,0 +1,32 @@
+# flexform: `make run` and `make test` set up .venv themselves (again when
+# pyproject.toml changes), then run. Quiet when already set up.
+PY      ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+PYTEST_ARGS ?=
+
+.PHONY: run test bench lint clean-runs
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	@echo "flexform: installing into $(VENV) (once, or when pyproject.toml changes)"
+	@$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+	@touch $(STAMP)
+
+RUN_CMD ?= sim paper-s1
+
+run: $(STAMP)
+	@$(BIN)/flexform $(RUN_CMD)
+
+test: $(STAMP)
+	@$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+bench: $(STAMP)
+	@$(BIN)/flexform bench controller --json docs/bench-controller.json
+
+lint: $(STAMP)
+	@$(BIN)/ruff check .
+
+clean-runs:
+	rm -rf runs/

@@ -1,0 +1,429 @@
+"""Scenario TOML -> validated, frozen config objects.
+
+Every error names the file, the field and what was expected (ConfigError); the
+CLI turns it into a one-line message and exit code 2.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
+
+
+class ConfigError(ValueError):
+    """A config file is unreadable or a field is missing or out of range."""
+
+    def __init__(self, source: str, fld: str, problem: str):
+        self.source, self.field, self.problem = source, fld, problem
+        super().__init__(f"{source}: {fld}: {problem}")
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Nominal controller gains (eqs 8-10, 17-20), the paper's names."""
+
+    k1H: float = 4.0
+    k2H: float = 2.0
+    k1G: float = 4.0
+    k2G: float = 2.0
+    alpha_H: float = 1.0
+    alpha_G: float = 10.0
+    k1s: float = 3.0
+    k2s: float = 1.0
+    k1g: float = 0.2
+    k2g: float = 1.0
+    k1theta: float = 3.0
+    k2theta: float = 1.0
+
+
+@dataclass(frozen=True)
+class CBF:
+    enabled: bool = True
+    form: str = "sound"  # "paper" | "sound"
+    d_min_agent: float = 1.35  # D_min agent-agent, centre to centre [m]
+    d_min_obstacle: float = 1.35  # D_min agent/virtual - obstacle centre [m]
+    d_max: float = 5.0  # D_max, overstretch bound [m]
+    virtual_agents: int = 16
+    eps: float = 3.0  # epsilon(h) = eps * h
+    eps_max: float = 1.0  # epsilon'(h') = eps_max * h'
+    margin: float = 0.03  # sound form: keep this far inside the bounds [m]
+    brake_fraction: float = 0.6  # sound form: share of alpha_i + alpha_j the barrier may count on
+    slack_weight: float = 1e3  # weight of the CBF slack in the relaxed QP
+    max_obstacles: int = 0  # rows reserved for obstacles (0 = as many as the scenario has)
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    center: tuple[float, float]
+    radius: float
+    velocity: tuple[float, float] = (0.0, 0.0)
+    # Waypoints (t, x, y), piecewise linear in time; holds the last one. Overrides velocity.
+    path: tuple[tuple[float, float, float], ...] = ()
+
+    def state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """True position and velocity at sim time t."""
+        if self.path:
+            ts = np.array([w[0] for w in self.path])
+            xy = np.array([[w[1], w[2]] for w in self.path])
+            if t <= ts[0]:
+                return xy[0].copy(), np.zeros(2)
+            if t >= ts[-1]:
+                return xy[-1].copy(), np.zeros(2)
+            k = int(np.searchsorted(ts, t, side="right")) - 1
+            v = (xy[k + 1] - xy[k]) / (ts[k + 1] - ts[k])
+            return xy[k] + v * (t - ts[k]), v
+        c = np.asarray(self.center, float)
+        v = np.asarray(self.velocity, float)
+        return c + v * t, v.copy()
+
+
+@dataclass(frozen=True)
+class Sheet:
+    grid: tuple[int, int] = (9, 9)
+    # Rest size factor: springs are at rest when a grasp pair is d_max apart (taut only then).
+    taut_at: str = "d_max"  # "d_max" | "start"
+    k_tension: float = 200.0  # spring stiffness in tension [N/m]
+    k_compression: float = 2.0  # weak in compression: a real sheet folds instead
+    damping: float = 2.0
+    particle_mass: float = 0.01
+    particle_radius: float = 0.02
+    publish_every: int = 10  # ticks between world/sheet messages
+
+
+@dataclass(frozen=True)
+class Sensors:
+    detection_sigma: float = 0.0  # obstacle detection noise, std dev [m]
+    miss_rate: float = 0.0  # probability a detection is missed
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    source: str
+    start: np.ndarray  # 2xN start positions P(0)
+    alpha: np.ndarray  # N acceleration limits alpha_i [m/s^2]
+    d_r: float  # robot diameter [m]
+    robot_mass: float
+    P_d: np.ndarray  # 2xN target shape, placed (eq 2 before s_d, theta_d)
+    s_d: float
+    theta_d: float  # [rad]
+    gains: Gains
+    cbf: CBF
+    obstacles: tuple[Obstacle, ...]
+    dt: float
+    t_max: float
+    noise: float  # uniform actuation noise, fraction of alpha_i
+    seed: int
+    sheet: Sheet = field(default_factory=Sheet)
+    sensors: Sensors = field(default_factory=Sensors)
+
+    @property
+    def n(self) -> int:
+        return self.start.shape[1]
+
+    @property
+    def g_d(self) -> np.ndarray:
+        return self.P_d.mean(axis=1)
+
+    def replace(self, **changes: Any) -> Scenario:
+        from dataclasses import replace
+
+        return replace(self, **changes)
+
+
+# ---------------------------------------------------------------- parsing helpers
+
+
+class _Reader:
+    """Reads typed fields out of a TOML table, naming the dotted path on error."""
+
+    def __init__(self, source: str, table: dict, prefix: str = ""):
+        self.source, self.table, self.prefix = source, table, prefix
+        self.used: set[str] = set()
+
+    def path(self, key: str) -> str:
+        return f"{self.prefix}{key}"
+
+    def fail(self, key: str, problem: str) -> ConfigError:
+        return ConfigError(self.source, self.path(key), problem)
+
+    def sub(self, key: str, required: bool = False) -> _Reader:
+        v = self.table.get(key, None)
+        self.used.add(key)
+        if v is None:
+            if required:
+                raise self.fail(key, "missing table")
+            v = {}
+        if not isinstance(v, dict):
+            raise self.fail(key, f"expected a table, got {type(v).__name__}")
+        return _Reader(self.source, v, self.path(key) + ".")
+
+    def get(self, key: str, default: Any = ..., ) -> Any:
+        self.used.add(key)
+        if key not in self.table:
+            if default is ...:
+                raise self.fail(key, "missing")
+            return default
+        return self.table[key]
+
+    def num(self, key: str, default: Any = ..., lo: float | None = None, hi: float | None = None,
+            lo_open: bool = False, integer: bool = False) -> float:
+        v = self.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise self.fail(key, f"expected a number, got {v!r}")
+        if integer and not float(v).is_integer():
+            raise self.fail(key, f"expected an integer, got {v!r}")
+        if not math.isfinite(v):
+            raise self.fail(key, f"expected a finite number, got {v!r}")
+        if lo is not None and (v < lo or (lo_open and v == lo)):
+            raise self.fail(key, f"expected {'>' if lo_open else '>='} {lo}, got {v!r}")
+        if hi is not None and v > hi:
+            raise self.fail(key, f"expected <= {hi}, got {v!r}")
+        return int(v) if integer else float(v)
+
+    def boolean(self, key: str, default: Any = ...) -> bool:
+        v = self.get(key, default)
+        if not isinstance(v, bool):
+            raise self.fail(key, f"expected true or false, got {v!r}")
+        return v
+
+    def choice(self, key: str, options: tuple[str, ...], default: Any = ...) -> str:
+        v = self.get(key, default)
+        if v not in options:
+            raise self.fail(key, f"expected one of {', '.join(options)}, got {v!r}")
+        return v
+
+    def points(self, key: str, default: Any = ..., width: int = 2) -> np.ndarray:
+        """A list of [x, y] (or width-long) rows -> array of shape (rows, width)."""
+        v = self.get(key, default)
+        if not isinstance(v, list) or not v:
+            raise self.fail(key, f"expected a non-empty list of [{', '.join('xyz'[:width] if width < 4 else 'txy')}] points, got {v!r}")
+        out = []
+        for k, p in enumerate(v):
+            if (not isinstance(p, list) or len(p) != width
+                    or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in p)
+                    or not all(math.isfinite(c) for c in p)):
+                raise ConfigError(self.source, f"{self.path(key)}[{k}]",
+                                  f"expected {width} finite numbers, got {p!r}")
+            out.append([float(c) for c in p])
+        return np.array(out)
+
+    def vec2(self, key: str, default: Any = ...) -> tuple[float, float]:
+        v = self.get(key, default)
+        if (not isinstance(v, list | tuple) or len(v) != 2
+                or not all(isinstance(c, int | float) and not isinstance(c, bool) and math.isfinite(c) for c in v)):
+            raise self.fail(key, f"expected [x, y] of finite numbers, got {v!r}")
+        return (float(v[0]), float(v[1]))
+
+    def check_unknown(self) -> None:
+        extra = sorted(set(self.table) - self.used)
+        if extra:
+            raise self.fail(extra[0], "unknown field")
+
+
+def _rot(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def _dataclass_from(reader: _Reader, cls: type, numeric_bounds: dict[str, dict]) -> Any:
+    kwargs = {}
+    for name, f in cls.__dataclass_fields__.items():
+        default = f.default
+        if name not in reader.table:
+            continue
+        if isinstance(default, bool):
+            kwargs[name] = reader.boolean(name)
+        elif isinstance(default, str):
+            kwargs[name] = reader.choice(name, numeric_bounds.get(name, {}).get("choices", (default,)))
+        elif isinstance(default, int | float):
+            b = numeric_bounds.get(name, {})
+            kwargs[name] = reader.num(name, integer=isinstance(default, int), **b)
+        else:
+            kwargs[name] = reader.get(name)
+    return cls(**kwargs)
+
+
+# ---------------------------------------------------------------- the scenario
+
+
+def resolve_scenario_path(name_or_path: str | Path) -> Path:
+    """A path, or a bare name looked up in deploy/scenarios/ (paper-s1 -> paper-s1.toml)."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists() or "/" in str(name_or_path):
+        return p
+    return SCENARIO_DIR / f"{name_or_path}.toml"
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    path = resolve_scenario_path(name_or_path)
+    src = str(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(src, "(file)", "no such scenario file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(src, "(file)", f"unreadable: {e}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(src, "(file)", f"not valid TOML: {e}") from None
+    return parse_scenario(data, src, default_name=path.stem)
+
+
+def parse_scenario(data: dict, source: str = "<scenario>", default_name: str = "scenario") -> Scenario:
+    r = _Reader(source, data)
+    name = r.get("name", default_name)
+    if not isinstance(name, str) or not name:
+        raise r.fail("name", f"expected a non-empty string, got {name!r}")
+    dt = r.num("dt", lo=0.0, lo_open=True, hi=1.0)
+    t_max = r.num("t_max", lo=0.0, lo_open=True)
+    seed = r.num("seed", 0, lo=0, integer=True)
+
+    rob = r.sub("robots", required=True)
+    start = rob.points("start").T
+    n = start.shape[1]
+    if n < 3:
+        raise rob.fail("start", f"expected at least 3 robots (a polygon), got {n}")
+    a = rob.get("alpha")
+    if isinstance(a, list):
+        if len(a) != n:
+            raise rob.fail("alpha", f"expected {n} values (one per robot in robots.start), got {len(a)}")
+        alpha = np.array([_positive(rob, "alpha", x, k) for k, x in enumerate(a)])
+    else:
+        alpha = np.full(n, rob.num("alpha", lo=0.0, lo_open=True))
+    d_r = rob.num("diameter", lo=0.0, lo_open=True)
+    mass = rob.num("mass", 1.0, lo=0.0, lo_open=True)
+    rob.check_unknown()
+
+    tg = r.sub("target", required=True)
+    if "vertices" in tg.table and "polar" in tg.table:
+        raise tg.fail("polar", "give either target.vertices or target.polar, not both")
+    if "polar" in tg.table:
+        pol = tg.sub("polar")
+        radius = pol.num("radius", lo=0.0, lo_open=True)
+        angles = pol.get("angles_deg")
+        if not isinstance(angles, list) or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in angles):
+            raise pol.fail("angles_deg", f"expected a list of numbers, got {angles!r}")
+        shape = np.array([[radius * math.cos(math.radians(x)), radius * math.sin(math.radians(x))]
+                          for x in angles]).T
+        pol.check_unknown()
+    else:
+        shape = tg.points("vertices").T
+    if shape.shape[1] != n:
+        raise tg.fail("vertices" if "vertices" in tg.table else "polar.angles_deg",
+                      f"expected {n} vertices (one per robot in robots.start), got {shape.shape[1]}")
+    rot = math.radians(tg.num("rotate_deg", 0.0))
+    centroid = np.array(tg.vec2("centroid"))
+    shape_b = shape - shape.mean(axis=1, keepdims=True)
+    P_d = _rot(rot) @ shape_b + centroid[:, None]
+    if np.linalg.matrix_rank(shape_b, tol=1e-9) < 2:
+        raise tg.fail("vertices", "target shape is degenerate (all vertices on a line)")
+    s_d = tg.num("scale", 1.0, lo=0.0, lo_open=True)
+    theta_d = math.radians(tg.num("theta_deg", 0.0, lo=-180.0, hi=180.0))
+    tg.check_unknown()
+
+    gr = r.sub("gains")
+    gains = _dataclass_from(gr, Gains, {k: {"lo": 0.0} for k in Gains.__dataclass_fields__})
+    gr.check_unknown()
+
+    cr = r.sub("cbf")
+    cbf = _dataclass_from(cr, CBF, {
+        "form": {"choices": ("sound", "paper")},
+        "d_min_agent": {"lo": 0.0, "lo_open": True},
+        "d_min_obstacle": {"lo": 0.0, "lo_open": True},
+        "d_max": {"lo": 0.0, "lo_open": True},
+        "virtual_agents": {"lo": 0},
+        "eps": {"lo": 0.0, "lo_open": True},
+        "eps_max": {"lo": 0.0, "lo_open": True},
+        "margin": {"lo": 0.0},
+        "brake_fraction": {"lo": 0.0, "lo_open": True, "hi": 1.0},
+        "slack_weight": {"lo": 0.0, "lo_open": True},
+        "max_obstacles": {"lo": 0},
+    })
+    cr.check_unknown()
+    if cbf.d_min_agent >= cbf.d_max:
+        raise ConfigError(source, "cbf.d_min_agent", f"expected < cbf.d_max ({cbf.d_max}), got {cbf.d_min_agent}")
+    if cbf.d_min_agent <= d_r:
+        raise ConfigError(source, "cbf.d_min_agent",
+                          f"expected > robots.diameter ({d_r}) so robots cannot touch, got {cbf.d_min_agent}")
+
+    obstacles = []
+    obs_list = r.get("obstacles", [])
+    if not isinstance(obs_list, list):
+        raise r.fail("obstacles", "expected an array of tables [[obstacles]]")
+    for k, o in enumerate(obs_list):
+        if not isinstance(o, dict):
+            raise ConfigError(source, f"obstacles[{k}]", "expected a table")
+        orr = _Reader(source, o, f"obstacles[{k}].")
+        radius = orr.num("radius", lo=0.0, lo_open=True)
+        path_pts: tuple = ()
+        if "path" in o:
+            pts = orr.points("path", width=3)
+            if np.any(np.diff(pts[:, 0]) <= 0):
+                raise orr.fail("path", "expected waypoints [t, x, y] with strictly increasing t")
+            path_pts = tuple(tuple(map(float, p)) for p in pts)
+            center = (path_pts[0][1], path_pts[0][2])
+            orr.get("center", None)
+        else:
+            center = orr.vec2("center")
+        vel = orr.vec2("velocity", (0.0, 0.0))
+        orr.check_unknown()
+        obstacles.append(Obstacle(center=center, radius=radius, velocity=vel, path=path_pts))
+
+    noise = r.sub("noise")
+    act_noise = noise.num("actuation", 0.0, lo=0.0, hi=1.0)
+    noise.check_unknown()
+
+    sheet = _sheet(source, r.sub("sheet"))
+    se = r.sub("sensors")
+    sensors = _dataclass_from(se, Sensors, {"detection_sigma": {"lo": 0.0}, "miss_rate": {"lo": 0.0, "hi": 1.0}})
+    se.check_unknown()
+    r.check_unknown()
+
+    return Scenario(name=name, source=source, start=start, alpha=alpha, d_r=d_r, robot_mass=mass,
+                    P_d=P_d, s_d=s_d, theta_d=theta_d, gains=gains, cbf=cbf,
+                    obstacles=tuple(obstacles), dt=dt, t_max=t_max, noise=act_noise, seed=seed,
+                    sheet=sheet, sensors=sensors)
+
+
+def _positive(r: _Reader, key: str, x: Any, k: int) -> float:
+    if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) or x <= 0:
+        raise ConfigError(r.source, f"{r.path(key)}[{k}]", f"expected a positive number, got {x!r}")
+    return float(x)
+
+
+def _sheet(source: str, sh: _Reader) -> Sheet:
+    kwargs: dict[str, Any] = {}
+    if "grid" in sh.table:
+        g = sh.get("grid")
+        if (not isinstance(g, list) or len(g) != 2
+                or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 2 for x in g)):
+            raise sh.fail("grid", f"expected [nx, ny] integers >= 2, got {g!r}")
+        kwargs["grid"] = (g[0], g[1])
+    bounds = {
+        "taut_at": {"choices": ("d_max", "start")},
+        "k_tension": {"lo": 0.0, "lo_open": True},
+        "particle_mass": {"lo": 0.0, "lo_open": True},
+        "particle_radius": {"lo": 0.0, "lo_open": True},
+        "k_compression": {"lo": 0.0},
+        "damping": {"lo": 0.0},
+        "publish_every": {"lo": 1},
+    }
+    for name, f in Sheet.__dataclass_fields__.items():
+        if name == "grid" or name not in sh.table:
+            continue
+        d = f.default
+        if isinstance(d, str):
+            kwargs[name] = sh.choice(name, bounds[name]["choices"])
+        else:
+            kwargs[name] = sh.num(name, integer=isinstance(d, int), **bounds.get(name, {}))
+    sh.check_unknown()
+    return Sheet(**kwargs)

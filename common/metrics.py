@@ -1,0 +1,114 @@
+"""Per-tick safety and convergence bookkeeping -> the summary.json fields.
+
+Pure numpy; used by `flexform sim` (ideal double integrators) and by the stack
+summary (where contacts come from the physics instead).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.config import Scenario
+from services.controller.cbf_rows import virtual_fractions
+
+VIOLATION_TOL = 1e-3  # a bound broken by more than 1 mm counts
+
+
+def polygon_distance(V: np.ndarray, c: np.ndarray) -> float:
+    """Distance from point c to the closed polygon V (2xN); 0 when c is inside (even-odd rule)."""
+    A = V
+    B = np.roll(V, -1, axis=1)
+    AB = B - A
+    t = np.clip(np.sum((c[:, None] - A) * AB, axis=0) / np.maximum(np.sum(AB * AB, axis=0), 1e-18), 0, 1)
+    closest = A + AB * t
+    dist = float(np.min(np.hypot(*(closest - c[:, None]))))
+    # even-odd ray cast to +x
+    ya, yb = A[1], B[1]
+    crosses = (ya > c[1]) != (yb > c[1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_at = A[0] + (c[1] - ya) * (B[0] - A[0]) / (yb - ya)
+    inside = int(np.sum(crosses & (x_at > c[0]))) % 2 == 1
+    return 0.0 if inside else dist
+
+
+class RunMetrics:
+    """Accumulates min distances, violations and contacts tick by tick."""
+
+    def __init__(self, scenario: Scenario):
+        self.sc = scenario
+        n = scenario.n
+        self.I, self.J = np.triu_indices(n, 1)
+        self.edges, self.nu = virtual_fractions(n, scenario.cbf.virtual_agents)
+        self.min_dist = {k: float("inf") for k in ("agent_agent", "agent_obstacle", "virtual_obstacle",
+                                                    "polygon_obstacle")}
+        self.max_pair_dist = 0.0
+        self.violations = {k: 0 for k in ("agent_agent", "agent_obstacle", "virtual_obstacle", "overstretch")}
+        self.contacts = {k: 0 for k in ("agent_agent", "agent_obstacle", "object_obstacle")}
+        self.ticks = 0
+        self.t_reached: float | None = None  # start of the final streak of reached ticks
+
+    def obstacle_D(self, r: np.ndarray) -> np.ndarray:
+        return np.maximum(self.sc.cbf.d_min_obstacle, r + self.sc.d_r / 2)
+
+    def update(self, t: float, P: np.ndarray, Q: np.ndarray, r: np.ndarray, reached: bool,
+               physics_contacts: dict[str, int] | None = None) -> None:
+        """One tick: robot positions P (2xN), true obstacle centres Q (2xM) and radii r (M)."""
+        sc, cbf = self.sc, self.sc.cbf
+        self.ticks += 1
+        dpair = np.hypot(*(P[:, self.I] - P[:, self.J]))
+        self._min("agent_agent", dpair)
+        self.max_pair_dist = max(self.max_pair_dist, float(np.max(dpair)))
+        self.violations["agent_agent"] += int(np.any(dpair < cbf.d_min_agent - VIOLATION_TOL))
+        self.violations["overstretch"] += int(np.any(dpair > cbf.d_max + VIOLATION_TOL))
+        contact_aa = bool(np.any(dpair < sc.d_r))
+        contact_ao = contact_oo = False
+        if Q.shape[1]:
+            D = self.obstacle_D(r)
+            dao = np.hypot(P[0][:, None] - Q[0][None], P[1][:, None] - Q[1][None])  # N x M
+            self._min("agent_obstacle", dao)
+            self.violations["agent_obstacle"] += int(np.any(dao < D[None] - VIOLATION_TOL))
+            contact_ao = bool(np.any(dao < r[None] + sc.d_r / 2))
+            if len(self.edges):
+                e = self.edges
+                Pv = P[:, e] * (1 - self.nu) + P[:, (e + 1) % sc.n] * self.nu
+                dvo = np.hypot(Pv[0][:, None] - Q[0][None], Pv[1][:, None] - Q[1][None])
+                self._min("virtual_obstacle", dvo)
+                self.violations["virtual_obstacle"] += int(np.any(dvo < D[None] - VIOLATION_TOL))
+            dpoly = np.array([polygon_distance(P, Q[:, j]) for j in range(Q.shape[1])])
+            self._min("polygon_obstacle", dpoly)
+            contact_oo = bool(np.any(dpoly < r))
+        if physics_contacts is not None:
+            for k in self.contacts:
+                self.contacts[k] += int(physics_contacts.get(k, 0) > 0)
+        else:
+            self.contacts["agent_agent"] += contact_aa
+            self.contacts["agent_obstacle"] += contact_ao
+            self.contacts["object_obstacle"] += contact_oo
+        if reached:
+            if self.t_reached is None:
+                self.t_reached = t
+        else:
+            self.t_reached = None
+
+    def _min(self, key: str, values: np.ndarray) -> None:
+        if values.size:
+            self.min_dist[key] = min(self.min_dist[key], float(np.min(values)))
+
+    def safety(self) -> dict:
+        def fin(x: float) -> float | None:
+            return round(x, 6) if np.isfinite(x) else None
+
+        return {
+            "min_dist": {k: fin(v) for k, v in self.min_dist.items()},
+            "max_pair_dist": fin(self.max_pair_dist),
+            "violations": dict(self.violations),
+            "contacts": dict(self.contacts),
+        }
+
+
+def tick_stats(ms: list[float] | np.ndarray) -> dict:
+    a = np.asarray(ms, float)
+    if a.size == 0:
+        return {"p50": None, "p99": None, "max": None}
+    return {"p50": round(float(np.percentile(a, 50)), 4), "p99": round(float(np.percentile(a, 99)), 4),
+            "max": round(float(a.max()), 4)}

@@ -1,0 +1,209 @@
+"""CBF rows A u <= b of the QP (35): collisions, virtual agents, overstretch.
+
+The row set is fixed per scenario so the QP compiles once: agent-agent and
+overstretch rows for every pair i < j, agent-obstacle rows for every robot and
+obstacle slot, virtual-agent-obstacle rows for every virtual agent and slot.
+Unused obstacle slots become 0 u <= BIG.
+
+Every row binds a relative body X_r = P M_r^T - Q O_r^T, where M (R x N) holds
+e_i - e_j (pairs), e_i (robot-obstacle) or (1-nu) e_i + nu e_j (virtual agent on
+edge ij, eq 30); the same M maps the inputs, U_rel = U M^T (W_j = 0 for
+obstacles). So A = [c_x * M, c_y * M] over u = [U_x; U_y].
+
+Two forms (cbf.form):
+- "paper": h = 2a(d - D) - v_r^2 and h' = 2a(D' - d) - v_r^2 with the rows
+  (29)/(34), i.e. (37)-(39), exactly as printed.
+- "sound": h = sqrt(2a(d - D)) + v_r (Wang, Ames & Egerstedt 2017) and
+  h' = sqrt(2a(D' - d)) - v_r with their exact Lie derivatives (the v_t^2/d
+  term the paper drops), bounds tightened by `margin` and a = brake_fraction *
+  (alpha_i + alpha_j) so braking capacity is shared with the other rows. Inside
+  the margin the row falls back to h = +-v_r (stop closing / stop separating).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.config import CBF
+
+BIG = 1e6  # right-hand side of an unused row
+KINDS = ("agent_agent", "agent_obstacle", "virtual_obstacle", "overstretch")
+
+
+@dataclass(frozen=True)
+class Obstacles:
+    """Obstacles as the controller sees them: centres, velocities, radii (M)."""
+
+    p: np.ndarray  # (2, M)
+    v: np.ndarray  # (2, M)
+    r: np.ndarray  # (M,)
+    inflate: np.ndarray | None = None  # (M,) extra clearance for stale tracks [m]
+
+    @staticmethod
+    def empty() -> Obstacles:
+        return Obstacles(np.zeros((2, 0)), np.zeros((2, 0)), np.zeros(0))
+
+    @property
+    def m(self) -> int:
+        return self.p.shape[1]
+
+
+def nearest(obstacles: Obstacles, P: np.ndarray, k: int) -> Obstacles:
+    """The k obstacles closest to any robot (more obstacles than the QP has slots for)."""
+    d = np.min(np.hypot(P[0][:, None] - obstacles.p[0][None], P[1][:, None] - obstacles.p[1][None]), axis=0)
+    keep = np.sort(np.argsort(d - obstacles.r)[:k])
+    infl = None if obstacles.inflate is None else obstacles.inflate[keep]
+    return Obstacles(obstacles.p[:, keep], obstacles.v[:, keep], obstacles.r[keep], infl)
+
+
+def virtual_fractions(n: int, v: int) -> tuple[np.ndarray, np.ndarray]:
+    """Edge index and nu of each virtual agent, evenly spread over the N edges.
+
+    Edge e joins robot e and robot (e+1) mod N; with m agents on an edge they sit
+    at nu = k/(m+1), k = 1..m (the robots themselves are the endpoints).
+    """
+    per_edge = np.full(n, v // n)
+    per_edge[: v % n] += 1
+    edges, nus = [], []
+    for e, m in enumerate(per_edge):
+        for k in range(1, m + 1):
+            edges.append(e)
+            nus.append(k / (m + 1))
+    return np.array(edges, int), np.array(nus, float)
+
+
+class RowBuilder:
+    """Builds (A, b, h) for the fixed row set of one scenario."""
+
+    def __init__(self, cbf: CBF, alpha: np.ndarray, d_r: float, n_obstacle_slots: int):
+        n = len(alpha)
+        self.cbf, self.n, self.m = cbf, n, n_obstacle_slots
+        self.alpha = np.asarray(alpha, float)
+        self.d_r = d_r
+        I, J = np.triu_indices(n, 1)
+        K = len(I)
+        edges, nu = virtual_fractions(n, cbf.virtual_agents)
+        V, M = len(edges), n_obstacle_slots
+        self.n_virtual = V
+        self.edges, self.nu = edges, nu
+
+        # Row blocks in order: agent_agent (K), agent_obstacle (N*M), virtual_obstacle (V*M), overstretch (K)
+        sizes = [K, n * M, V * M, K]
+        self.slices = {}
+        start = 0
+        for kind, size in zip(KINDS, sizes, strict=True):
+            self.slices[kind] = slice(start, start + size)
+            start += size
+        R = start
+        self.R = R
+        Mx = np.zeros((R, n))  # body/input map
+        O = np.zeros((R, M))  # obstacle selector
+        labels: list[tuple[str, int, int]] = []
+        s = self.slices
+        Mx[np.arange(K), I] = 1.0
+        Mx[np.arange(K), J] = -1.0
+        labels += [("agent_agent", int(i), int(j)) for i, j in zip(I, J, strict=True)]
+        ri, ro = np.meshgrid(np.arange(n), np.arange(M), indexing="ij")
+        rows = s["agent_obstacle"].start + np.arange(n * M)
+        Mx[rows, ri.ravel()] = 1.0
+        O[rows, ro.ravel()] = 1.0
+        labels += [("agent_obstacle", int(i), int(o)) for i, o in zip(ri.ravel(), ro.ravel(), strict=True)]
+        rk, ro = np.meshgrid(np.arange(V), np.arange(M), indexing="ij")
+        rows = s["virtual_obstacle"].start + np.arange(V * M)
+        e = edges[rk.ravel()]
+        Mx[rows, e] += 1.0 - nu[rk.ravel()]
+        Mx[rows, (e + 1) % n] += nu[rk.ravel()]
+        O[rows, ro.ravel()] = 1.0
+        labels += [("virtual_obstacle", int(k), int(o)) for k, o in zip(rk.ravel(), ro.ravel(), strict=True)]
+        rows = s["overstretch"].start + np.arange(K)
+        Mx[rows, I] = 1.0
+        Mx[rows, J] = -1.0
+        labels += [("overstretch", int(i), int(j)) for i, j in zip(I, J, strict=True)]
+        self.M, self.O, self.labels = Mx, O, labels
+        self.obstacle_row = O.any(axis=1)
+        self.stretch = np.zeros(R, bool)
+        self.stretch[s["overstretch"]] = True
+
+        # a of each row: alpha_i + alpha_j for pairs, alpha_i for obstacles,
+        # (1-nu) alpha_i + nu alpha_j for virtual agents (eq 38).
+        self.a_paper = np.abs(Mx) @ self.alpha
+        self.a_paper[s["virtual_obstacle"]] = Mx[s["virtual_obstacle"]] @ self.alpha
+        self.D_pair = np.where(self.stretch, cbf.d_max, np.where(self.obstacle_row, 0.0, cbf.d_min_agent))
+        self.sgn = np.where(self.stretch, -1.0, 1.0)  # +1 collision rows, -1 overstretch rows
+        self.eps = np.where(self.stretch, cbf.eps_max, cbf.eps)
+        self.a_sound = self.a_paper * cbf.brake_fraction
+        self.MT, self.OT = Mx.T.copy(), O.T.copy()
+        self._A = np.zeros((R, 2 * n))
+        self.kind_index = np.repeat(np.arange(4), sizes)
+
+    def obstacle_D(self, obstacles: Obstacles) -> np.ndarray:
+        """Minimum centre distance per obstacle: the scenario's D_min, never
+        less than touching (r_j + d_r/2), plus any inflation for stale tracks."""
+        D = np.maximum(self.cbf.d_min_obstacle, obstacles.r + self.d_r / 2)
+        if obstacles.inflate is not None:
+            D = D + obstacles.inflate
+        return D
+
+    def relative(self, P: np.ndarray, Pdot: np.ndarray, obstacles: Obstacles):
+        """Relative position and velocity of every row's pair, row D, and unused-row mask."""
+        if obstacles.m > self.m:
+            obstacles = nearest(obstacles, P, self.m)
+        m = obstacles.m
+        if m == self.m:
+            Q, Qdot, Dobs = obstacles.p, obstacles.v, self.obstacle_D(obstacles)
+        else:
+            Q, Qdot, Dobs = np.zeros((2, self.m)), np.zeros((2, self.m)), np.zeros(self.m)
+            Q[:, :m], Qdot[:, :m], Dobs[:m] = obstacles.p, obstacles.v, self.obstacle_D(obstacles)
+        X = P @ self.MT - Q @ self.OT
+        Xdot = Pdot @ self.MT - Qdot @ self.OT
+        D = self.D_pair + self.O @ Dobs  # D_pair is 0 on obstacle rows
+        unused = None if m == self.m else self.obstacle_row & ~self.O[:, :m].any(axis=1)
+        return X, Xdot, D, unused
+
+    def build(self, P: np.ndarray, Pdot: np.ndarray, obstacles: Obstacles):
+        """(A (R x 2N), b (R,), h (R,), d (R,), (c_x, c_y)) for the current state."""
+        X, Xdot, D, unused = self.relative(P, Pdot, obstacles)
+        d = np.maximum(np.sqrt(X[0] * X[0] + X[1] * X[1]), 1e-9)
+        n_x, n_y = X[0] / d, X[1] / d
+        v_r = n_x * Xdot[0] + n_y * Xdot[1]  # radial relative speed, > 0 separating
+        if self.cbf.form == "paper":
+            c_x, c_y, b, h = self._paper_rows(d, n_x, n_y, v_r, D)
+        else:
+            v_t2 = np.maximum(Xdot[0] * Xdot[0] + Xdot[1] * Xdot[1] - v_r * v_r, 0.0)
+            c_x, c_y, b, h = self._sound_rows(d, n_x, n_y, v_r, v_t2, D)
+        np.minimum(b, BIG, out=b)
+        np.maximum(b, -BIG, out=b)
+        if unused is not None:
+            c_x[unused], c_y[unused], b[unused], h[unused], d[unused] = 0.0, 0.0, BIG, np.inf, np.nan
+        A = self._A
+        np.multiply(c_x[:, None], self.M, out=A[:, : self.n])
+        np.multiply(c_y[:, None], self.M, out=A[:, self.n:])
+        return A, b, h, d, (c_x, c_y)
+
+    def _paper_rows(self, d, n_x, n_y, v_r, D):
+        """Rows (29) and (34) as printed (eqs 36-39); sgn = +1 collision, -1 overstretch."""
+        sgn, a = self.sgn, self.a_paper
+        Pv = d * v_r  # P_ij^T Pdot_ij
+        h = 2 * a * sgn * (d - D) - v_r * v_r  # eqs 27, 33
+        b = sgn * a * Pv + 0.5 * d * self.eps * h  # eqs 37-39
+        return Pv * n_x, Pv * n_y, b, h  # eq 36: P^T Pdot P^T/||P||
+
+    def _sound_rows(self, d, n_x, n_y, v_r, v_t2, D):
+        """Exact-derivative rows of h = sqrt(2a gap) + sgn v_r, with a safety margin.
+
+        collision   (gap = d - D - margin):  -n^T U_rel <= a v_r/sqrt(2a gap) + v_t^2/d + eps h
+        overstretch (gap = D - margin - d):   n^T U_rel <= -a v_r/sqrt(2a gap) - v_t^2/d + eps h
+        with v_t^2/d the centripetal part of dv_r/dt = n^T U_rel + v_t^2/d. Inside the
+        margin (gap <= 0) the row keeps h = sgn v_r from falling (stop closing the gap);
+        h is then reported as the continuous extension -sqrt(2a|gap|) + sgn v_r.
+        """
+        sgn, a, eps = self.sgn, self.a_sound, self.eps
+        gap = sgn * (d - D) - self.cbf.margin
+        outside = gap > 0
+        root = np.sqrt(2 * a * np.abs(gap))
+        svr = sgn * v_r
+        h = svr + np.where(outside, root, -root)
+        b = eps * svr + outside * (a * svr / np.maximum(root, 1e-12) + eps * root) + sgn * v_t2 / d
+        return -sgn * n_x, -sgn * n_y, b, h

@@ -1,0 +1,154 @@
+"""The controller core: nominal U_f, CBF rows, QP, fallbacks. No I/O, no clock.
+
+    ctrl = Controller(scenario)
+    U, diag = ctrl.step(P, Pdot, obstacles, t)
+
+U is always finite and inside the box |U_i| <= alpha_i. If the hard QP is
+infeasible it is re-solved with slack on the CBF rows; if that fails too, or
+anything is non-finite, every robot brakes at its limit (never zero: for a
+double integrator zero acceleration is a coast).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.braking import brake
+from common.config import Scenario
+from common.formation import NominalController
+from services.controller.cbf_rows import KINDS, Obstacles, RowBuilder
+from services.controller.qp import make_backend
+
+# reached (summary.json): gamma (eq 3) < 1e-3, |e_g| < 0.05 m, |e_s| < 0.01, |e_theta| < 0.01 rad
+REACHED = {"gamma": 1e-3, "e_g": 0.05, "e_s": 0.01, "e_theta": 0.01}
+
+
+@dataclass
+class Diagnostics:
+    gamma: float
+    e_s: float
+    e_theta: float
+    e_g: np.ndarray
+    min_h: dict[str, float]
+    active: list[tuple[str, int, int]]
+    slack: float  # largest CBF slack used this tick (0 when the hard QP was feasible)
+    solve_ms: float
+    tick_ms: float
+    backend: str
+    fallback: str  # "" | "slack" | "brake"
+    infeasible: bool  # the hard QP had no solution this tick
+    U_f: np.ndarray = field(repr=False, default=None)
+
+    @property
+    def e_g_norm(self) -> float:
+        return float(np.hypot(*self.e_g))
+
+    @property
+    def reached(self) -> bool:
+        return (self.gamma < REACHED["gamma"] and self.e_g_norm < REACHED["e_g"]
+                and abs(self.e_s) < REACHED["e_s"] and abs(self.e_theta) < REACHED["e_theta"])
+
+
+class Controller:
+    """Formation controller + CBF safety filter for one scenario."""
+
+    def __init__(self, scenario: Scenario, *, backend: str = "cvxpy", form: str | None = None,
+                 cbf_enabled: bool | None = None, obstacle_slots: int | None = None):
+        cbf = scenario.cbf
+        if form is not None:
+            if form not in ("paper", "sound"):
+                raise ValueError(f"unknown CBF form {form!r}; expected paper or sound")
+            cbf = cbf.__class__(**{**cbf.__dict__, "form": form})
+        if cbf_enabled is not None:
+            cbf = cbf.__class__(**{**cbf.__dict__, "enabled": cbf_enabled})
+        self.cbf = cbf
+        self.scenario = scenario
+        self.alpha = np.asarray(scenario.alpha, float)
+        self.dt = scenario.dt
+        self.n = scenario.n
+        self.nominal = NominalController(scenario.gains, scenario.P_d, scenario.s_d, scenario.theta_d)
+        if obstacle_slots is None:
+            # one slot at least, so an obstacle that appears mid-run (tracker) is never ignored
+            obstacle_slots = max(cbf.max_obstacles, len(scenario.obstacles), 1)
+        self.rows = RowBuilder(cbf, self.alpha, scenario.d_r, obstacle_slots)
+        self.backend_name = backend
+        self.qp = make_backend(backend, self.rows.M, self.alpha, cbf.slack_weight)
+        self.box = np.concatenate((self.alpha, self.alpha))
+        present = [(k, sl.start) for k, sl in self.rows.slices.items() if sl.stop > sl.start]
+        self._kinds_present = [k for k, _ in present]
+        self._kind_starts = np.array([st for _, st in present], dtype=np.intp)
+        self.stats = {"ticks": 0, "infeasible": 0, "fallbacks": 0, "brakes": 0}
+
+    @property
+    def form(self) -> str:
+        return self.cbf.form
+
+    def set_target(self, P_d: np.ndarray, s_d: float, theta_d: float) -> None:
+        P_d = np.asarray(P_d, float)
+        if P_d.shape != (2, self.n):
+            raise ValueError(f"target P_d must be 2x{self.n}, got {P_d.shape}")
+        self.nominal.set_target(P_d, s_d, theta_d)
+
+    def step(self, P: np.ndarray, Pdot: np.ndarray, obstacles: Obstacles | None = None,
+             t: float = 0.0) -> tuple[np.ndarray, Diagnostics]:
+        """One control tick: U_f from the formation errors, then the safety filter."""
+        t0 = time.perf_counter()
+        U_f, err = self.nominal(P, Pdot)
+        U, diag = self.filter(P, Pdot, U_f, obstacles)
+        diag.gamma, diag.e_s, diag.e_theta, diag.e_g = err.gamma, err.e_s, err.e_theta, err.e_g
+        diag.tick_ms = (time.perf_counter() - t0) * 1e3
+        return U, diag
+
+    def filter(self, P: np.ndarray, Pdot: np.ndarray, U_f: np.ndarray,
+               obstacles: Obstacles | None = None) -> tuple[np.ndarray, Diagnostics]:
+        """The CBF-QP (35) around any nominal input U_f (2xN); always finite, inside the box."""
+        t0 = time.perf_counter()
+        obstacles = obstacles if obstacles is not None else Obstacles.empty()
+        self.stats["ticks"] += 1
+        u_f = np.ascontiguousarray(U_f).ravel()  # [U_x; U_y]
+        fallback, infeasible, slack, solve_ms = "", False, 0.0, 0.0
+        min_h = {k: float("inf") for k in KINDS}
+        active: list[tuple[str, int, int]] = []
+        if not np.isfinite(u_f).all():  # a non-finite P or Pdot makes U_f non-finite too
+            u, fallback = None, "brake"
+        elif not self.cbf.enabled:
+            u = np.minimum(np.maximum(u_f, -self.box), self.box)  # the box alone: the clipped U_f
+        else:
+            A, b, h, _, (c_x, c_y) = self.rows.build(P, Pdot, obstacles)
+            mins = np.minimum.reduceat(h, self._kind_starts)
+            for k, v in zip(self._kinds_present, mins, strict=True):
+                min_h[k] = float(v)
+            res = self.qp.solve(u_f, A, b, c_x, c_y)
+            solve_ms = res.solve_ms
+            u = res.u if res.ok else None
+            if not res.ok:
+                infeasible = True
+                self.stats["infeasible"] += 1
+                res = self.qp.solve_slack(u_f, A, b, c_x, c_y)
+                solve_ms += res.solve_ms
+                if res.ok:
+                    u, fallback = res.u, "slack"
+                    slack = float(np.max(res.slack, initial=0.0))
+                else:
+                    u, fallback = None, "brake"
+            if u is not None and np.isfinite(u).all():
+                act = np.flatnonzero(A @ u >= b - 1e-6 * (1.0 + np.abs(b)))
+                active = [self.rows.labels[i] for i in act]
+        if u is None or not np.isfinite(u).all():
+            U, fallback = brake(Pdot, self.alpha, self.dt), "brake"
+        else:
+            u = np.minimum(np.maximum(u, -self.box), self.box)  # tolerances never leave the box
+            U = u.reshape(2, self.n)
+        if fallback:
+            self.stats["fallbacks"] += 1
+        if fallback == "brake":
+            self.stats["brakes"] += 1
+        nan = float("nan")
+        diag = Diagnostics(gamma=nan, e_s=nan, e_theta=nan, e_g=np.full(2, nan),
+                           min_h=min_h, active=active, slack=slack, solve_ms=solve_ms,
+                           tick_ms=(time.perf_counter() - t0) * 1e3, backend=self.backend_name,
+                           fallback=fallback, infeasible=infeasible, U_f=U_f)
+        return U, diag

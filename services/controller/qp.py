@@ -1,0 +1,153 @@
+"""The QP (35): min sum ||U_i - U_fi||^2  s.t.  A u <= b,  |u| <= alpha.
+
+Two backends solve the same rows:
+- `CvxpyQP` (default): built once per scenario; every per-tick quantity is a
+  cp.Parameter (DPP, compiled once). Only the per-row 2-vectors (c_x, c_y) are
+  parameters; the constant sparse body map M selects the inputs, so
+  A u = c_x * (M u_x) + c_y * (M u_y) and the parameter map stays O(R), not O(R N).
+  Solved by Clarabel.
+- `DaqpQP`: the dense matrices handed straight to DAQP's active-set solver.
+
+Variables are ordered u = [U_x (N); U_y (N)]. Each backend also has a relaxed
+problem with a nonnegative slack on every CBF row (box rows stay hard):
+min ||u - u_f||^2 + w (||s||^2 + 1^T s)  s.t.  A u <= b + s.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+INF = 1e30
+
+
+@dataclass
+class QPResult:
+    ok: bool
+    u: np.ndarray | None  # (2N,)
+    status: str
+    solve_ms: float
+    slack: np.ndarray | None = None
+
+
+class CvxpyQP:
+    name = "cvxpy"
+
+    def __init__(self, M: np.ndarray, alpha: np.ndarray, slack_weight: float):
+        import cvxpy as cp
+
+        self.cp = cp
+        R, N = M.shape
+        Msp = sp.csr_array(M)
+        self.ux, self.uy = cp.Variable(N), cp.Variable(N)
+        self.ufx, self.ufy = cp.Parameter(N), cp.Parameter(N)
+        self.cx, self.cy, self.b = cp.Parameter(R), cp.Parameter(R), cp.Parameter(R)
+        lhs = cp.multiply(self.cx, Msp @ self.ux) + cp.multiply(self.cy, Msp @ self.uy)
+        box = [self.ux <= alpha, self.ux >= -alpha, self.uy <= alpha, self.uy >= -alpha]
+        # ||u - u_f||^2 up to a constant: keeps u_f in the linear term only (smaller problem data)
+        dist = cp.sum_squares(self.ux) + cp.sum_squares(self.uy) - 2 * (self.ufx @ self.ux + self.ufy @ self.uy)
+        self.hard = cp.Problem(cp.Minimize(dist), [lhs <= self.b, *box])
+        self.s = cp.Variable(R, nonneg=True)
+        w = float(slack_weight)
+        self.soft = cp.Problem(cp.Minimize(dist + w * cp.sum_squares(self.s) + w * cp.sum(self.s)),
+                               [lhs <= self.b + self.s, *box])
+        assert self.hard.is_dpp() and self.soft.is_dpp()
+        self.opts = dict(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10,
+                         tol_ktratio=1e-8, max_iter=200)
+        # The relaxed problem's objective is dominated by w s^2: it needs tighter tolerances
+        # for u to match the active-set solution to 1e-5 (measured: 1e-10 gives 6e-4 m/s^2).
+        self.opts_soft = {**self.opts, "tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}
+
+    def _set(self, u_f, c_x, c_y, b):
+        n = len(u_f) // 2
+        # Shapes and finiteness are guaranteed by the caller; writing the leaf's value
+        # directly skips CVXPY's per-assignment validation (~20 us per parameter).
+        for par, val in ((self.ufx, u_f[:n]), (self.ufy, u_f[n:]), (self.cx, c_x), (self.cy, c_y), (self.b, b)):
+            par._value = np.ascontiguousarray(val, dtype=float)
+
+    def _run(self, prob, slack: bool) -> QPResult:
+        t0 = time.perf_counter()
+        try:
+            prob.solve(**(self.opts_soft if slack else self.opts))
+            status = prob.status
+        except self.cp.error.SolverError as e:
+            status = f"solver_error: {e}"
+        ms = (time.perf_counter() - t0) * 1e3
+        if status not in ("optimal", "optimal_inaccurate") or self.ux.value is None:
+            return QPResult(False, None, status, ms)
+        u = np.concatenate((self.ux.value, self.uy.value))
+        return QPResult(True, u, status, ms, self.s.value.copy() if slack else None)
+
+    def solve(self, u_f, A, b, c_x, c_y) -> QPResult:
+        self._set(u_f, c_x, c_y, b)
+        return self._run(self.hard, slack=False)
+
+    def solve_slack(self, u_f, A, b, c_x, c_y) -> QPResult:
+        self._set(u_f, c_x, c_y, b)
+        return self._run(self.soft, slack=True)
+
+
+class DaqpQP:
+    name = "daqp"
+
+    def __init__(self, M: np.ndarray, alpha: np.ndarray, slack_weight: float):
+        import daqp
+
+        self.daqp = daqp
+        R, N = M.shape
+        self.R, self.n = R, 2 * N
+        box = np.concatenate((alpha, alpha)).astype(float)
+        self.H = 2.0 * np.eye(self.n)
+        self.upper = np.concatenate((box, np.zeros(R)))
+        self.lower = np.concatenate((-box, np.full(R, -INF)))
+        self.sense = np.zeros(self.n + R, dtype=np.int32)
+        w = float(slack_weight)
+        self.Hs = np.diag(np.concatenate((np.full(self.n, 2.0), np.full(R, 2.0 * w))))
+        self.fs_slack = np.full(R, w)
+        self.upper_s = np.concatenate((box, np.full(R, INF), np.zeros(R)))
+        self.lower_s = np.concatenate((-box, np.zeros(R), np.full(R, -INF)))
+        self.sense_s = np.zeros(self.n + 2 * R, dtype=np.int32)
+        self.negI = -np.eye(R)
+        self.model = None
+
+    def solve(self, u_f, A, b, c_x, c_y) -> QPResult:
+        self.upper[self.n:] = b
+        t0 = time.perf_counter()
+        # A reused workspace (daqp.Model) saves ~5 us a tick over daqp.solve's setup.
+        if self.model is None:
+            self.model = self.daqp.Model()
+            self.model.setup(self.H, -2.0 * u_f, A, self.upper, self.lower, self.sense)
+        else:
+            self.model.update(f=-2.0 * u_f, A=A, bupper=self.upper)
+        x, _, flag, _ = self.model.solve()
+        ms = (time.perf_counter() - t0) * 1e3
+        if flag < 1:
+            self.model = None  # start the next tick from a fresh workspace
+            return QPResult(False, None, f"daqp exitflag {flag}", ms)
+        return QPResult(True, np.asarray(x), "optimal", ms)
+
+    def solve_slack(self, u_f, A, b, c_x, c_y) -> QPResult:
+        self.upper_s[self.n + self.R:] = b
+        Aaug = np.hstack((A, self.negI))
+        f = np.concatenate((-2.0 * u_f, self.fs_slack))
+        t0 = time.perf_counter()
+        x, _, flag, _ = self.daqp.solve(self.Hs, f, Aaug, self.upper_s, self.lower_s, self.sense_s)
+        ms = (time.perf_counter() - t0) * 1e3
+        if flag < 1:
+            return QPResult(False, None, f"daqp exitflag {flag}", ms)
+        x = np.asarray(x)
+        return QPResult(True, x[: self.n], "optimal", ms, x[self.n:])
+
+
+BACKENDS = {"cvxpy": CvxpyQP, "daqp": DaqpQP}
+
+
+def make_backend(name: str, M: np.ndarray, alpha: np.ndarray, slack_weight: float):
+    try:
+        cls = BACKENDS[name]
+    except KeyError:
+        raise ValueError(f"unknown QP backend {name!r}; expected one of {', '.join(BACKENDS)}") from None
+    return cls(M, alpha, slack_weight)

@@ -1,0 +1,101 @@
+"""`flexform bench`: speed figures, printed and written as JSON.
+
+controller: the controller tick (U_f + CBF rows + QP) on every tick of paper-s1
+and paper-s2 with both backends, and a scaling table over N for random
+formations with 2-3 obstacles.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.config import load_scenario, parse_scenario
+from common.metrics import tick_stats
+from tools.sim import run_sim
+
+BACKENDS = ("cvxpy", "daqp")
+SCALING_N = (4, 5, 10, 20, 50)
+
+
+def random_scenario(n: int, seed: int, t_max: float) -> dict:
+    """N robots on a jittered grid at 1.8 m spacing, sent 12 m away past 2-3 obstacles."""
+    rng = np.random.default_rng(seed)
+    cols = math.ceil(math.sqrt(n))
+    grid = np.array([(k % cols, k // cols) for k in range(n)], float) * 1.8
+    start = grid + rng.uniform(-0.2, 0.2, grid.shape)
+    target = grid + rng.uniform(-0.3, 0.3, grid.shape)
+    g0, g1 = start.mean(axis=0), np.array([12.0, 12.0])
+    m = int(rng.integers(2, 4))
+    obstacles = [{"center": list(g0 + (g1 - g0) * f + rng.normal(0, 1.0, 2) + [0.0, 3.0]), "radius": 0.6}
+                 for f in np.linspace(0.3, 0.7, m)]
+    span = float(np.max(np.linalg.norm(start[:, None] - start[None], axis=-1)))
+    return {
+        "name": f"random-n{n}", "dt": 0.01, "t_max": t_max, "seed": seed,
+        "robots": {"start": start.tolist(), "alpha": 5.0, "diameter": 0.35},
+        "target": {"vertices": target.tolist(), "centroid": g1.tolist(), "rotate_deg": 30.0},
+        "cbf": {"d_min_agent": 1.0, "d_min_obstacle": 1.35, "d_max": max(5.0, 1.6 * span),
+                "virtual_agents": n},
+        "obstacles": obstacles,
+    }
+
+
+def controller_records(quick: bool = False) -> list[dict]:
+    records = []
+    for name in ("paper-s1", "paper-s2"):
+        sc = load_scenario(name)
+        if quick:
+            sc = sc.replace(t_max=2.0)
+        for backend in BACKENDS:
+            res = run_sim(sc, backend=backend)
+            st = tick_stats(res.trajectory["tick_ms"][1:])  # tick 0 pays for imports/compile
+            qp = tick_stats(res.trajectory["solve_ms"][1:])
+            records.append({"name": f"{name}/{backend}", "scenario": name, "n_robots": sc.n, "backend": backend,
+                            "ticks": len(res.trajectory["t"]) - 1, "tick_ms_p50": st["p50"],
+                            "tick_ms_p99": st["p99"], "tick_ms_max": st["max"], "qp_ms_p50": qp["p50"],
+                            "qp_ms_p99": qp["p99"]})
+            print(_row(records[-1]), flush=True)
+    for n in SCALING_N:
+        sc = parse_scenario(random_scenario(n, seed=n, t_max=0.5 if quick else 3.0), f"<random n={n}>")
+        for backend in BACKENDS:
+            res = run_sim(sc, backend=backend)
+            st = tick_stats(res.trajectory["tick_ms"][1:])
+            qp = tick_stats(res.trajectory["solve_ms"][1:])
+            active = float(np.mean(res.trajectory["n_active"] > 0))
+            records.append({"name": f"random-n{n}/{backend}", "scenario": f"random-n{n}", "n_robots": n,
+                            "backend": backend, "ticks": len(res.trajectory["t"]) - 1,
+                            "tick_ms_p50": st["p50"], "tick_ms_p99": st["p99"], "tick_ms_max": st["max"],
+                            "qp_ms_p50": qp["p50"], "qp_ms_p99": qp["p99"],
+                            "ticks_with_active_rows": round(active, 3)})
+            print(_row(records[-1]), flush=True)
+    return records
+
+
+def _row(r: dict) -> str:
+    return (f"{r['name']:<22} N={r['n_robots']:<3} ticks={r['ticks']:<5} tick p50={r['tick_ms_p50']:.3f} ms  "
+            f"p99={r['tick_ms_p99']:.3f} ms  (QP p50={r['qp_ms_p50']:.3f} ms)")
+
+
+def machine() -> dict:
+    import os
+
+    return {"date": time.strftime("%Y-%m-%d"), "python": platform.python_version(),
+            "machine": platform.machine(), "cpus": os.cpu_count(), "processor": platform.processor() or None}
+
+
+def main(args) -> int:
+    if args.what == "controller":
+        records = controller_records(quick=args.quick)
+    else:  # pragma: no cover - argparse restricts the choices
+        raise SystemExit(2)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        m = machine()
+        Path(args.json).write_text(json.dumps([{**r, "machine": m} for r in records], indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,90 @@
+"""The `flexform` command line. Each subcommand imports its tool lazily.
+
+Exit codes: 0 success, 1 run finished but not reached / unsafe, 2 bad input
+(arguments, config files), 3 a service failed past its restart budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from common.config import ConfigError
+
+EXIT_BAD_INPUT = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad argument is one line on stderr and exit code 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        sys.stderr.write(f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        sys.exit(EXIT_BAD_INPUT)
+
+
+def _default_run_dir(label: str) -> Path:
+    return Path("runs") / f"{label}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from common.config import load_scenario
+    from tools.sim import result_table, run_sim, write_outputs
+
+    sc = load_scenario(args.scenario)
+    res = run_sim(sc, backend=args.backend, form=args.form, cbf=not args.no_cbf, seed=args.seed,
+                  progress=not args.quiet)
+    out = Path(args.out) if args.out else _default_run_dir(sc.name)
+    write_outputs(res, out)
+    print(result_table(res.summary))
+    print(f"wrote {out}/summary.json and {out}/trajectory.npz")
+    s = res.summary
+    safe = not any(s["violations"].values()) and not any(s["contacts"].values())
+    return 0 if (s["reached"] and (safe or args.no_cbf)) else 1
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from tools import bench
+
+    return bench.main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="flexform", description="Multi-robot deformable-sheet transport with CBFs, over Zenoh.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    s = sub.add_parser("sim", help="the paper's setting in one process (ideal double integrators, no Zenoh)",
+                       description="Run a scenario with ideal double integrators in one process; "
+                                   "writes DIR/summary.json and DIR/trajectory.npz.")
+    s.add_argument("scenario", help="scenario name in deploy/scenarios (paper-s1) or a path to a .toml")
+    s.add_argument("--no-cbf", action="store_true", help="no CBF rows: U = U_f clipped to the box")
+    s.add_argument("--form", choices=("paper", "sound"), help="CBF form (default: the scenario's cbf.form)")
+    s.add_argument("--backend", choices=("cvxpy", "daqp"), default="cvxpy", help="QP backend (default cvxpy)")
+    s.add_argument("--out", metavar="DIR", help="output folder (default runs/<scenario>-<timestamp>/)")
+    s.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_sim)
+
+    b = sub.add_parser("bench", help="benchmarks, printed and written as JSON")
+    b.add_argument("what", choices=("controller",), help="which benchmark")
+    b.add_argument("--json", metavar="FILE", help="also write the records as JSON")
+    b.add_argument("--quick", action="store_true", help="fewer ticks (a smoke run, not for docs)")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        sys.stderr.write(f"flexform: error: {e}\n")
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        sys.stderr.write("flexform: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
