@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	@$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
 	@touch $(STAMP)
 
-RUN_CMD ?= sim paper-s1
+RUN_CMD ?= up paper-s1
 
 run: $(STAMP)
 	@$(BIN)/flexform $(RUN_CMD)

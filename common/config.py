@@ -90,11 +90,15 @@ class Sheet:
     # Rest size factor: springs are at rest when a grasp pair is d_max apart (taut only then).
     taut_at: str = "d_max"  # "d_max" | "start"
     k_tension: float = 200.0  # spring stiffness in tension [N/m]
-    k_compression: float = 2.0  # weak in compression: a real sheet folds instead
-    damping: float = 2.0
-    particle_mass: float = 0.01
+    k_compression: float = 0.2  # weak in compression: a real sheet folds instead
+    damping: float = 0.5  # with the light particles, inside the explicit-spring stability limit
+    particle_mass: float = 0.003  # 0.23 kg for 9x9: a slack sheet barely loads the robots
     particle_radius: float = 0.02
     publish_every: int = 10  # ticks between world/sheet messages
+    # Gravity in the top view: each particle is pulled toward its place in the grasp polygon
+    # (omega = sqrt(k/m) = 20 rad/s at the default mass, critically damped).
+    sag_stiffness: float = 1.2  # [N/m]
+    sag_damping: float = 0.12  # [N s/m]
 
 
 @dataclass(frozen=True)
@@ -416,6 +420,8 @@ def _sheet(source: str, sh: _Reader) -> Sheet:
         "k_compression": {"lo": 0.0},
         "damping": {"lo": 0.0},
         "publish_every": {"lo": 1},
+        "sag_stiffness": {"lo": 0.0},
+        "sag_damping": {"lo": 0.0},
     }
     for name, f in Sheet.__dataclass_fields__.items():
         if name == "grid" or name not in sh.table:
@@ -427,3 +433,110 @@ def _sheet(source: str, sh: _Reader) -> Sheet:
             kwargs[name] = sh.num(name, integer=isinstance(d, int), **bounds.get(name, {}))
     sh.check_unknown()
     return Sheet(**kwargs)
+
+
+# ---------------------------------------------------------------- the stack
+
+STACK_DIR = Path(__file__).resolve().parent.parent / "deploy" / "stacks"
+RESTART_POLICIES = ("never", "on-failure", "always")
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    """One service of a stack; count = "robots" starts one per robot (name-<i>, --robot i)."""
+
+    name: str
+    module: str
+    args: tuple[str, ...] = ()
+    per_robot: bool = False
+    restart: str = "on-failure"
+    max_restarts: int = 3
+    backoff_s: float = 0.5  # first restart delay, doubling per restart
+    backoff_cap_s: float = 8.0
+    required: bool = False  # the run cannot go on without it (the world: it is the clock)
+
+
+@dataclass(frozen=True)
+class Stack:
+    name: str
+    source: str
+    scenario: str  # name or path, resolved by load_scenario
+    processes: tuple[ProcessSpec, ...]
+    zenoh_profile: str = "local"
+    readiness_timeout: float = 60.0
+    hold_reached_s: float = 1.0  # a run ends once the target is reached and held this long (sim time)
+
+
+def resolve_stack_path(name_or_path: str | Path) -> Path | None:
+    """A stack file for this argument, or None if it names a scenario instead."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" and p.is_file():
+        try:
+            return p if "process" in tomllib.loads(p.read_text()) else None
+        except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError):
+            return None
+    cand = STACK_DIR / f"{name_or_path}.toml"
+    return cand if cand.is_file() else None
+
+
+def load_stack(path: str | Path, scenario: str | None = None) -> Stack:
+    src = str(path)
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(src, "(file)", "no such stack file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(src, "(file)", f"unreadable: {e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(src, "(file)", f"not valid TOML: {e}") from None
+    return parse_stack(data, src, scenario)
+
+
+def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
+    r = _Reader(source, data)
+    name = r.get("name", Path(source).stem)
+    sc = scenario if scenario is not None else r.get("scenario")
+    if scenario is not None:
+        r.get("scenario", None)
+    if not isinstance(sc, str) or not sc:
+        raise r.fail("scenario", f"expected a scenario name or path, got {sc!r}")
+    profile = r.get("zenoh_profile", "local")
+    if not isinstance(profile, str) or not profile:
+        raise r.fail("zenoh_profile", f"expected a profile name in deploy/zenoh/, got {profile!r}")
+    ready = r.num("readiness_timeout", 60.0, lo=0.0, lo_open=True)
+    hold = r.num("hold_reached_s", 1.0, lo=0.0)
+    procs = r.get("process")
+    if not isinstance(procs, list) or not procs:
+        raise r.fail("process", "expected at least one [[process]] table")
+    specs = []
+    seen = set()
+    for k, pt in enumerate(procs):
+        if not isinstance(pt, dict):
+            raise ConfigError(source, f"process[{k}]", "expected a table")
+        pr = _Reader(source, pt, f"process[{k}].")
+        pname = pr.get("name")
+        if not isinstance(pname, str) or not pname or any(c in pname for c in "/*$#? "):
+            raise pr.fail("name", f"expected a service name without / * $ # ? or spaces, got {pname!r}")
+        if pname in seen:
+            raise pr.fail("name", f"duplicate service name {pname!r}")
+        seen.add(pname)
+        module = pr.get("module")
+        if not isinstance(module, str) or not module.replace(".", "").replace("_", "").isalnum():
+            raise pr.fail("module", f"expected a Python module path like services.world, got {module!r}")
+        args = pr.get("args", [])
+        if not isinstance(args, list) or not all(isinstance(a, str) for a in args):
+            raise pr.fail("args", f"expected a list of strings, got {args!r}")
+        count = pr.get("count", 1)
+        if count not in (1, "robots"):
+            raise pr.fail("count", f"expected 1 or \"robots\", got {count!r}")
+        specs.append(ProcessSpec(
+            name=pname, module=module, args=tuple(args), per_robot=count == "robots",
+            restart=pr.choice("restart", RESTART_POLICIES, "on-failure"),
+            max_restarts=pr.num("max_restarts", 3, lo=0, integer=True),
+            backoff_s=pr.num("backoff_s", 0.5, lo=0.0),
+            backoff_cap_s=pr.num("backoff_cap_s", 8.0, lo=0.0),
+            required=pr.boolean("required", False)))
+        pr.check_unknown()
+    r.check_unknown()
+    return Stack(name=name, source=source, scenario=sc, processes=tuple(specs), zenoh_profile=profile,
+                 readiness_timeout=ready, hold_reached_s=hold)

@@ -7,6 +7,7 @@ Exit codes: 0 success, 1 run finished but not reached / unsafe, 2 bad input
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -44,6 +45,43 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0 if (s["reached"] and (safe or args.no_cbf)) else 1
 
 
+def cmd_up(args: argparse.Namespace) -> int:
+    import secrets
+
+    from common.config import (
+        STACK_DIR,
+        load_scenario,
+        load_stack,
+        resolve_scenario_path,
+        resolve_stack_path,
+    )
+    from deploy.supervisor import Supervisor
+
+    stack_path = resolve_stack_path(args.target)
+    if stack_path is not None:
+        stack = load_stack(stack_path)
+        scenario_arg = stack.scenario
+    else:
+        scenario_arg = args.target
+        stack = load_stack(STACK_DIR / f"{args.stack}.toml", scenario=scenario_arg)
+    sc = load_scenario(scenario_arg)
+    scenario_path = str(resolve_scenario_path(scenario_arg).resolve())
+    out = Path(args.out) if args.out else _default_run_dir(sc.name)
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError(str(out), "--out", "run folder exists and is not empty (nothing is overwritten)")
+    ns = args.ns or f"run-{secrets.token_hex(3)}"
+    extra = {"controller": ["--backend", args.backend]} if args.backend else {}
+    sup = Supervisor(stack, sc, scenario_path, out, ns=ns, realtime=args.realtime, seed=args.seed,
+                     quiet=args.quiet, extra_args=extra)
+    code = sup.run()
+    s = json.loads((out / "summary.json").read_text())
+    from tools.stack_report import summary_table
+
+    print(summary_table(s))
+    print(f"run folder: {out}  (summary.json, logs/)")
+    return code
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from tools import bench
 
@@ -65,6 +103,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)
+
+    u = sub.add_parser("up", help="run the stack: every service its own process, over Zenoh",
+                       description="Start the stack's processes (world, drivers, tracker, controller), "
+                                   "run until the target is reached and held or t_max, write "
+                                   "runs/<id>/summary.json and logs/.")
+    u.add_argument("target", metavar="STACK_OR_SCENARIO",
+                   help="a stack in deploy/stacks (or .toml path), or a scenario (gets the default stack)")
+    u.add_argument("--realtime", action="store_true", help="wall-clock mode (default lockstep)")
+    u.add_argument("--seed", type=int, help="seed (default: the scenario's)")
+    u.add_argument("--ns", help="Zenoh namespace (default: a fresh one per run)")
+    u.add_argument("--out", metavar="DIR", help="run folder (default runs/<scenario>-<timestamp>/)")
+    u.add_argument("--stack", default="default", help="stack for a bare scenario (default: default)")
+    u.add_argument("--backend", choices=("cvxpy", "daqp"), help="override the controller's QP backend")
+    u.add_argument("--quiet", action="store_true", help="no live status line")
+    u.set_defaults(func=cmd_up)
 
     b = sub.add_parser("bench", help="benchmarks, printed and written as JSON")
     b.add_argument("what", choices=("controller",), help="which benchmark")

@@ -1,0 +1,472 @@
+"""One Zenoh session per process: typed publish/subscribe, liveliness, receive filter.
+
+Discovery with multicast off: one process (the supervisor, or a test) listens on
+``tcp/127.0.0.1:PORT`` (PORT free per run); every node gets
+``FLEXFORM_ZENOH_CONNECT=tcp/127.0.0.1:PORT`` and listens on an ephemeral loopback
+port. Gossip passes locators through that rendezvous and the peers connect to each
+other directly: a full mesh (traffic keeps flowing after the rendezvous dies).
+
+A node loop::
+
+    with Bus("driver-0", ns) as bus:
+        bus.install_signal_handlers()          # SIGINT/SIGTERM -> bus.stopping
+        cmds = bus.subscribe(bus.topics.cmd(0), Cmd, n_robots=n)
+        state = bus.publisher(bus.topics.state(0), State)
+        while not bus.stopping:
+            for key, msg in bus.recv(timeout=0.1):   # first recv announces alive/<service>
+                ...
+
+Samples are copied out of Zenoh's thread into per-subscription inboxes and only
+decoded in ``poll``/``recv`` on the node's thread. A payload that fails decode is
+counted in ``bus.rejected[key]`` and logged (rate-limited), never raised.
+
+Receive filter (the seam for the seeded fault layer): every decoded message goes
+through ``filter(key, msg, now) -> [(deliver_at, msg), ...]``; an empty list drops
+it, ``deliver_at > now`` holds it until ``bus.now() >= deliver_at``. ``now`` is the
+tick set by ``bus.set_clock(tick)`` (lockstep: call it once per tick) or, if it was
+never called, ``time.monotonic()`` seconds (realtime). ``bus.last_tick[key]`` is
+the newest tick that crossed Zenoh on a key, delivered or not, so lockstep
+bookkeeping never waits for a withheld message.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import os
+import re
+import signal
+import threading
+import time
+import weakref
+from collections import deque
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import NamedTuple
+
+import msgspec
+import zenoh
+
+from common.messages import Message, MessageError, decode, encode, type_for_key
+from common.topics import Topics, parse_key, validate_service
+
+log = logging.getLogger("flexform.bus")
+
+PROFILE_DIR = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
+ENV_CONNECT = "FLEXFORM_ZENOH_CONNECT"
+ENV_LISTEN = "FLEXFORM_ZENOH_LISTEN"
+ENV_PROFILE = "FLEXFORM_ZENOH_PROFILE"
+REJECT_LOG_PERIOD = 1.0  # s between "rejected" log lines per key (the counter is exact)
+
+ReceiveFilter = Callable[[str, Message, float], Iterable[tuple[float, Message]]]
+
+
+def deliver_now(key: str, msg: Message, now: float) -> list[tuple[float, Message]]:
+    """Default receive filter: every message, immediately."""
+    return [(now, msg)]
+
+
+class Delivery(NamedTuple):
+    key: str
+    msg: Message
+
+
+# Zenoh ignores a malformed connect endpoint silently; catch the common slips here.
+_ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws)/(\[[0-9a-fA-F:.]+\]|[^\s/:\[\]]+):\d{1,5}(#\S*)?$")
+
+
+def _endpoints(arg: Iterable[str] | None, env: str) -> list[str] | None:
+    if arg is not None:
+        eps, source = [str(e) for e in arg], "argument"
+    elif (value := os.environ.get(env)) is not None:
+        eps, source = [e.strip() for e in value.split(",") if e.strip()], env
+    else:
+        return None
+    for e in eps:
+        if e.split("/", 1)[0] in ("tcp", "udp", "tls", "quic", "ws") and not _ENDPOINT_RE.match(e):
+            raise ValueError(f"{source}: Zenoh endpoint {e!r} is not like tcp/127.0.0.1:7447")
+    return eps
+
+
+def _profile_path(profile: str | os.PathLike | None) -> Path:
+    profile = profile or os.environ.get(ENV_PROFILE) or "local"
+    path = Path(profile)
+    if path.suffix != ".json5":
+        path = PROFILE_DIR / f"{profile}.json5"
+    if not path.is_file():
+        raise FileNotFoundError(f"Zenoh profile {profile!r} not found at {path}")
+    return path
+
+
+class Publisher:
+    """Typed publisher on one concrete key; ``put`` stamps stamp_ns and seq."""
+
+    def __init__(self, bus: Bus, key: str, msg_type: type[Message], reliable: bool):
+        self.key, self.msg_type = key, msg_type
+        self._robot = parse_key(key).robot
+        self._seq = 0
+        self._pub = bus.session.declare_publisher(
+            key,
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            # BLOCK: a full queue slows the sender instead of silently dropping state/commands.
+            congestion_control=zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP,
+            express=True)
+
+    def put(self, msg: Message) -> Message:
+        """Stamp, validate (MessageError if a receiver would reject it), send; returns what was sent."""
+        if type(msg) is not self.msg_type:
+            raise TypeError(f"{self.key} carries {self.msg_type.__name__}, got {type(msg).__name__}")
+        robot = getattr(msg, "robot", None)
+        if self._robot is not None and robot is not None and robot != self._robot:
+            raise ValueError(f"{self.key} is robot {self._robot}'s key, message says robot {robot}")
+        sent = msgspec.structs.replace(msg, stamp_ns=time.time_ns(), seq=self._seq)
+        self._pub.put(encode(sent))
+        self._seq += 1
+        return sent
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Subscription:
+    """Typed subscription; samples wait in an inbox until the node loop polls."""
+
+    def __init__(self, bus: Bus, key_expr: str, msg_type: type[Message] | None, latest_only: bool,
+                 n_robots: int | None, capacity: int):
+        self.key_expr, self.msg_type, self.n_robots = key_expr, msg_type, n_robots
+        self.latest_only = latest_only
+        self._bus = bus
+        self._lock = threading.Lock()
+        self._fifo: deque[tuple[str, bytes]] = deque()
+        self._capacity = capacity
+        self._latest: dict[str, bytes] = {}  # latest_only: newest payload per key
+        self._held: list[tuple[float, int, str, Message]] = []  # heap of withheld messages
+        self._order = itertools.count()
+        self._key_info: dict[str, tuple[type[Message] | None, int | None]] = {}
+        self._sub = bus.session.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Zenoh's thread: copy the bytes out and wake the node loop; no decoding, no Zenoh calls.
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        key, data = str(sample.key_expr), sample.payload.to_bytes()
+        with self._lock:
+            self._bus._count(self._bus._received, key)
+            if self.latest_only:
+                self._latest[key] = data
+            else:
+                if len(self._fifo) >= self._capacity:
+                    self._fifo.popleft()
+                    self._bus._count(self._bus._overflowed, key)
+                self._fifo.append((key, data))
+        self._bus._wake.set()
+
+    def _decode(self, key: str, data: bytes) -> Message | None:
+        try:
+            if key not in self._key_info:  # (type, robot index) from the key, parsed once per key
+                try:
+                    robot = parse_key(key).robot
+                except ValueError as e:
+                    raise MessageError(str(e)) from None
+                cls = self.msg_type or type_for_key(key)
+                self._key_info[key] = (cls, robot)
+            cls, robot = self._key_info[key]
+            if cls is None:
+                raise MessageError("no message type is carried on this key")
+            msg = decode(cls, data, n_robots=self.n_robots)
+            if robot is not None and getattr(msg, "robot", robot) != robot:
+                raise MessageError(f"robot {msg.robot} sent on robot {robot}'s key")
+            return msg
+        except MessageError as e:
+            self._bus._reject(key, e.reason)
+            return None
+
+    def poll(self) -> list[Delivery]:
+        """Everything deliverable now, oldest first; never blocks."""
+        self._bus.announce()
+        with self._lock:
+            raw = list(self._fifo) if not self.latest_only else list(self._latest.items())
+            self._fifo.clear()
+            self._latest.clear()
+        bus, now = self._bus, self._bus.now()
+        out: list[Delivery] = []
+        fresh: list[Delivery] = []
+        for key, data in raw:
+            msg = self._decode(key, data)
+            if msg is None:
+                continue
+            if msg.tick > bus.last_tick.get(key, -1):
+                bus.last_tick[key] = msg.tick
+            for at, m in bus._filter(key, msg, now):
+                if at <= now:
+                    fresh.append(Delivery(key, m))
+                else:
+                    heapq.heappush(self._held, (at, next(self._order), key, m))
+        while self._held and self._held[0][0] <= now:  # held ones are older: release first
+            _, _, key, m = heapq.heappop(self._held)
+            out.append(Delivery(key, m))
+        return out + fresh
+
+    def recv(self, timeout: float | None = None) -> list[Delivery]:
+        """Wait up to timeout s (None = until stopping) for at least one delivery."""
+        return self._bus._wait(self.poll, timeout, presence=False)
+
+    def next_release(self) -> float | None:
+        """deliver_at of the first withheld message, if any."""
+        return self._held[0][0] if self._held else None
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
+class AliveWatch:
+    """Presence of services from their liveliness tokens (history included)."""
+
+    def __init__(self, bus: Bus, pattern: str):
+        self._bus = bus
+        self._prefix = bus.topics.alive("x")[:-1]
+        self._events: deque[tuple[str, bool]] = deque()
+        self._alive: set[str] = set()
+        if "/" in pattern:
+            raise ValueError(f"alive pattern {pattern!r} must be one key chunk")
+        if pattern != "*" and "$*" not in pattern:
+            pattern = pattern.replace("*", "$*")  # Zenoh spells a wildcard inside a chunk "$*"
+        self._sub = bus.session.liveliness().declare_subscriber(
+            self._prefix + pattern, self._on_sample, history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        service = str(sample.key_expr)[len(self._prefix):]
+        self._events.append((service, sample.kind == zenoh.SampleKind.PUT))
+        self._bus._presence.set()
+        self._bus._wake.set()
+
+    def poll(self) -> list[tuple[str, bool]]:
+        """Changes since the last poll as (service, present), oldest first."""
+        changes = []
+        while self._events:
+            service, present = self._events.popleft()
+            (self._alive.add if present else self._alive.discard)(service)
+            changes.append((service, present))
+        return changes
+
+    @property
+    def alive(self) -> frozenset[str]:
+        self.poll()
+        return frozenset(self._alive)
+
+    def wait_for(self, services: Iterable[str], timeout: float, present: bool = True) -> bool:
+        """Wait until every service is present (or, present=False, gone); False on timeout."""
+        wanted = set(services)
+        done = (lambda: wanted <= self.alive) if present else (lambda: not wanted & self.alive)
+        # Not cut short by a stop request: a stopping supervisor waits for its children to go.
+        return bool(self._bus._wait(lambda: done() or [], timeout, announce=False, stoppable=False,
+                                    presence=False))
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
+class Bus:
+    """The process's Zenoh session for one service in one namespace."""
+
+    def __init__(self, service: str, ns: str, *, profile: str | os.PathLike | None = None,
+                 connect: Iterable[str] | None = None, listen: Iterable[str] | None = None):
+        self.service = validate_service(service)
+        self.topics = Topics(ns)
+        self.ns = ns
+        self._received: dict[str, int] = {}  # written on Zenoh's thread: read via the property
+        self._overflowed: dict[str, int] = {}
+        self.rejected: dict[str, int] = {}  # failed decode/validation, per key (node thread)
+        self.last_tick: dict[str, int] = {}  # newest valid tick per key, delivered or not
+        self._filter: ReceiveFilter = deliver_now
+        self._clock: float | None = None
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._presence = threading.Event()  # a liveliness token came or went
+        self._count_lock = threading.Lock()
+        self._last_reject_log: dict[str, float] = {}
+        self._subs: list[Subscription] = []
+        self._watches: list[AliveWatch] = []
+        self._pubs: list[Publisher] = []
+        self._token = None
+        self._closed = False
+        self._close_lock = threading.Lock()
+
+        conf = zenoh.Config.from_file(str(_profile_path(profile)))
+        for name, arg, env in (("connect", connect, ENV_CONNECT), ("listen", listen, ENV_LISTEN)):
+            eps = _endpoints(arg, env)
+            if eps is not None:
+                conf.insert_json5(f"{name}/endpoints", msgspec.json.encode(eps).decode())
+        self.session = zenoh.open(conf)
+        _close_at_exit(self)
+        log.info("service=%s event=bus_open ns=%s zid=%s connect=%s listen=%s", service, ns,
+                 self.session.zid(), _endpoints(connect, ENV_CONNECT), _endpoints(listen, ENV_LISTEN))
+
+    # -- declarations ---------------------------------------------------------------------
+    def publisher(self, key: str, msg_type: type[Message], reliable: bool = True) -> Publisher:
+        pub = Publisher(self, self._own(key), msg_type, reliable)
+        self._pubs.append(pub)
+        return pub
+
+    def subscribe(self, key_expr: str, msg_type: type[Message] | None, *,
+                  latest_only: bool = False, n_robots: int | None = None,
+                  capacity: int = 10_000) -> Subscription:
+        """msg_type None = the type each key carries (e.g. a recorder on topics.all()).
+
+        latest_only keeps only the newest undelivered message per key (latest-value topics);
+        otherwise up to ``capacity`` wait per subscription and the oldest overflow is counted.
+        """
+        sub = Subscription(self, self._own(key_expr), msg_type, latest_only, n_robots, capacity)
+        self._subs.append(sub)
+        return sub
+
+    def watch_alive(self, pattern: str = "*") -> AliveWatch:
+        """Watch liveliness tokens alive/<pattern>; pattern is one chunk, "*" or e.g. "driver-*"."""
+        watch = AliveWatch(self, pattern)
+        self._watches.append(watch)
+        return watch
+
+    def announce(self) -> None:
+        """Declare alive/<service>. Done after the subscriptions so "alive" implies "listening"."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(self.topics.alive(self.service))
+
+    def _own(self, key: str) -> str:
+        if not key.startswith(self.topics.prefix + "/"):
+            raise ValueError(f"key {key!r} is outside this bus's namespace {self.topics.prefix}/")
+        return key
+
+    # -- receiving ------------------------------------------------------------------------
+    def set_receive_filter(self, fn: ReceiveFilter | None) -> None:
+        self._filter = fn or deliver_now
+
+    def set_clock(self, now: float) -> None:
+        """Lockstep: the current tick; held messages are released against it."""
+        self._clock = now
+
+    def now(self) -> float:
+        return time.monotonic() if self._clock is None else self._clock
+
+    def poll(self) -> list[Delivery]:
+        self.announce()
+        return [d for sub in self._subs for d in sub.poll()]
+
+    def recv(self, timeout: float | None = None) -> list[Delivery]:
+        """Deliveries from every subscription; waits up to timeout s for at least one.
+
+        Returns early, possibly empty, when stopping or when a watched liveliness token came
+        or went (so a lockstep loop re-checks who it is waiting for).
+        """
+        return self._wait(self.poll, timeout)
+
+    def _wait(self, poll: Callable[[], list], timeout: float | None, *, announce: bool = True,
+              stoppable: bool = True, presence: bool = True) -> list:
+        if announce:
+            self.announce()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            self._wake.clear()  # before polling, so a sample arriving meanwhile re-sets it
+            out = poll()
+            if out or (stoppable and self._stop.is_set()):
+                return out or []
+            if presence and self._presence.is_set():  # let the loop re-check who is alive
+                self._presence.clear()
+                return []
+            wait = None if deadline is None else deadline - time.monotonic()
+            if wait is not None and wait <= 0:
+                return []
+            if self._clock is None:  # realtime: wake when a held message falls due
+                due = [t for s in self._subs if (t := s.next_release()) is not None]
+                if due:
+                    until = max(0.0, min(due) - time.monotonic())
+                    wait = until if wait is None else min(wait, until)
+            self._wake.wait(wait)
+
+    @property
+    def received(self) -> dict[str, int]:
+        """Samples that crossed Zenoh per key, rejected ones included (a snapshot)."""
+        with self._count_lock:
+            return dict(self._received)
+
+    @property
+    def overflowed(self) -> dict[str, int]:
+        """Samples dropped per key because a subscription's inbox was full (a snapshot)."""
+        with self._count_lock:
+            return dict(self._overflowed)
+
+    def _count(self, table: dict[str, int], key: str) -> None:
+        with self._count_lock:
+            table[key] = table.get(key, 0) + 1
+
+    def _reject(self, key: str, reason: str) -> None:
+        self._count(self.rejected, key)
+        now = time.monotonic()
+        if now - self._last_reject_log.get(key, -1e9) >= REJECT_LOG_PERIOD:
+            self._last_reject_log[key] = now
+            log.warning("service=%s event=rejected key=%s reason=%r count=%d",
+                        self.service, key, reason, self.rejected[key])
+
+    # -- stopping -------------------------------------------------------------------------
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def request_stop(self) -> None:
+        """Make the node loop end: recv returns and ``stopping`` turns True. Thread/signal safe."""
+        self._stop.set()
+        self._wake.set()
+
+    def install_signal_handlers(self, signals=(signal.SIGINT, signal.SIGTERM)) -> None:
+        """First SIGINT/SIGTERM stops the loop gracefully; a second one acts as default."""
+        def handler(signum, frame):
+            log.info("service=%s event=signal signal=%s", self.service, signal.Signals(signum).name)
+            for s in signals:  # a second signal must still be able to kill a stuck loop
+                default = signal.default_int_handler if s == signal.SIGINT else signal.SIG_DFL
+                signal.signal(s, default)
+            self.request_stop()
+
+        for s in signals:
+            signal.signal(s, handler)
+
+    def close(self) -> None:
+        """Undeclare everything and close the session. Idempotent."""
+        with self._close_lock:
+            if self._closed:
+                return
+            self._closed = True
+        self.request_stop()
+        for obj in [*self._subs, *self._watches, *self._pubs, self._token]:
+            try:
+                if obj is not None:
+                    obj.undeclare()
+            except Exception as e:  # a half-dead session must still be closed below
+                log.debug("service=%s event=undeclare_failed error=%s", self.service, e)
+        self.session.close()
+        log.info("service=%s event=bus_closed", self.service)
+
+    def __enter__(self) -> Bus:
+        return self
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _close_at_exit(bus: Bus) -> None:
+    # A callback subscriber owns a non-daemon thread that threading._shutdown joins before
+    # atexit runs: the interpreter hangs at exit unless the session is closed first.
+    ref = weakref.ref(bus)
+
+    def close() -> None:
+        if (b := ref()) is not None:
+            b.close()
+
+    register = getattr(threading, "_register_atexit", None)
+    try:
+        (register or __import__("atexit").register)(close)
+    except RuntimeError:  # interpreter already shutting down
+        pass

@@ -1,0 +1,80 @@
+"""What every service process shares: its command line, logging, stats file.
+
+A node is `python -m services.<name> --scenario S --ns NS [--seed N] [--realtime]`;
+the supervisor passes the Zenoh endpoints in FLEXFORM_ZENOH_CONNECT and the run
+folder in FLEXFORM_RUN_DIR. Bad arguments or a bad scenario: one line, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from common.config import ConfigError, Scenario, load_scenario
+
+ENV_RUN_DIR = "FLEXFORM_RUN_DIR"
+EXIT_BAD_INPUT = 2
+
+
+class NodeArgs(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        sys.exit(EXIT_BAD_INPUT)
+
+
+def node_parser(prog: str) -> argparse.ArgumentParser:
+    p = NodeArgs(prog=prog)
+    p.add_argument("--scenario", required=True, help="scenario name or .toml path")
+    p.add_argument("--ns", default="default", help="stack namespace (keys under flexform/<ns>/)")
+    p.add_argument("--seed", type=int, help="seed (default: the scenario's)")
+    p.add_argument("--realtime", action="store_true", help="wall-clock mode (default lockstep)")
+    p.add_argument("--deadline", type=float, default=2.0,
+                   help="lockstep: wall seconds to wait for a live participant before treating it as absent")
+    return p
+
+
+def setup_logging(service: str) -> logging.Logger:
+    """One line per event, service first, key=value (the supervisor keeps the file)."""
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format=f"%(asctime)s service={service} level=%(levelname)s %(message)s")
+    return logging.getLogger(f"flexform.{service}")
+
+
+def load_or_exit(args: argparse.Namespace, service: str) -> Scenario:
+    try:
+        sc = load_scenario(args.scenario)
+    except ConfigError as e:
+        sys.stderr.write(f"{service}: error: {e}\n")
+        sys.exit(EXIT_BAD_INPUT)
+    if args.seed is not None:
+        sc = sc.replace(seed=args.seed)
+    return sc
+
+
+class StatsFile:
+    """<run>/stats/<service>.json, rewritten at most once a second and at exit.
+
+    How the supervisor learns a node's counters (rejected messages, latencies)
+    without a control channel; a kill -9 loses at most the last second.
+    """
+
+    def __init__(self, service: str, period: float = 1.0):
+        run = os.environ.get(ENV_RUN_DIR)
+        self.path = Path(run) / "stats" / f"{service}.json" if run else None
+        self.period, self.last = period, 0.0
+
+    def write(self, data: dict[str, Any], force: bool = False) -> None:
+        now = time.monotonic()
+        if self.path is None or (not force and now - self.last < self.period):
+            return
+        self.last = now
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(data))
+        tmp.replace(self.path)

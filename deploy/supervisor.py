@@ -1,0 +1,396 @@
+"""The supervisor behind `flexform up`: start, watch, restart and stop the stack.
+
+It opens the rendezvous Zenoh session (listening on a free loopback port that
+every child connects to), starts the stack's processes in order, each in its own
+session so a terminal Ctrl-C reaches only the supervisor, waits for each one's
+liveliness token, and writes each one's log to <run>/logs/<service>.log. While
+the run goes it shows a status line, restarts failed services per their policy,
+and keeps the run's books from the world's ground truth and the controller's
+status. The run ends when the target is reached and held (sim time), at t_max,
+on Ctrl-C, or when a service fails past its restart budget; then everything is
+stopped in reverse order (SIGINT, SIGTERM after 5 s, SIGKILL after 5 more) and
+summary.json is written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.config import ProcessSpec, Scenario, Stack
+from common.metrics import RunMetrics, tick_stats
+from tools.sim import SCHEMA_VERSION
+
+EXIT_OK, EXIT_UNSAFE, EXIT_BAD_INPUT, EXIT_SERVICE_FAILED = 0, 1, 2, 3
+STOP_GRACE_S = 5.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Child:
+    spec: ProcessSpec
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    next_start: float = 0.0  # monotonic time of a pending restart
+    pids: list[int] = field(default_factory=list)
+
+    def start(self, env: dict) -> None:
+        log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                     start_new_session=True, cwd=os.getcwd())
+        log.close()
+        self.pids.append(self.proc.pid)
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+
+class Supervisor:
+    def __init__(self, stack: Stack, scenario: Scenario, scenario_path: str, run_dir: Path, *,
+                 ns: str, realtime: bool = False, seed: int | None = None, quiet: bool = False,
+                 extra_args: dict[str, list[str]] | None = None):
+        self.stack, self.sc, self.run_dir = stack, scenario, run_dir
+        self.ns, self.realtime, self.quiet = ns, realtime, quiet
+        self.seed = scenario.seed if seed is None else seed
+        self.port = free_port()
+        (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+        self.log = open(run_dir / "logs" / "supervisor.log", "a", buffering=1)
+        common = ["--scenario", scenario_path, "--ns", ns, "--seed", str(self.seed)]
+        if realtime:
+            common.append("--realtime")
+        self.children: list[Child] = []
+        extra_args = extra_args or {}
+        for spec in stack.processes:
+            names = [f"{spec.name}-{i}" for i in range(scenario.n)] if spec.per_robot else [spec.name]
+            for i, name in enumerate(names):
+                argv = [sys.executable, "-m", spec.module, *common, *spec.args, *extra_args.get(spec.name, [])]
+                if spec.per_robot:
+                    argv += ["--robot", str(i)]
+                if spec.name == "world":
+                    others = [c for s in stack.processes if s.name != "world"
+                              for c in ([f"{s.name}-{j}" for j in range(scenario.n)] if s.per_robot else [s.name])]
+                    argv += ["--wait-for", ",".join(others), "--ready-timeout", str(stack.readiness_timeout)]
+                self.children.append(Child(spec, name, argv, run_dir / "logs" / f"{name}.log"))
+        self.env = {**os.environ, "FLEXFORM_ZENOH_CONNECT": f"tcp/127.0.0.1:{self.port}",
+                    "FLEXFORM_ZENOH_PROFILE": stack.zenoh_profile, "FLEXFORM_RUN_DIR": str(run_dir),
+                    "PYTHONUNBUFFERED": "1"}
+        self.interrupted = False
+        self.failed: str | None = None
+
+    def say(self, msg: str) -> None:
+        self.log.write(f"{time.strftime('%H:%M:%S')} service=supervisor {msg}\n")
+
+    # ------------------------------------------------------------------ run
+
+    def run(self) -> int:
+        from common.bus import Bus
+        from common.messages import Cmd, ControllerStatus, Event, State, Truth
+
+        prev = signal.signal(signal.SIGINT, self._on_sigint)
+        signal.signal(signal.SIGTERM, self._on_sigint)
+        wall0 = time.monotonic()
+        book = Books(self.sc, self.stack.hold_reached_s)
+        try:
+            with Bus("supervisor", self.ns, profile=self.stack.zenoh_profile,
+                     listen=[f"tcp/127.0.0.1:{self.port}"], connect=[]) as bus:
+                T = bus.topics
+                bus.subscribe(T.truth(), Truth, n_robots=self.sc.n)
+                bus.subscribe(T.status(), ControllerStatus)
+                bus.subscribe(T.events(), Event)
+                bus.subscribe(T.state(), State, n_robots=self.sc.n)
+                bus.subscribe(T.cmd(), Cmd, n_robots=self.sc.n)
+                alive = bus.watch_alive("*")
+                bus.announce()
+                self.say(f"event=start pid={os.getpid()} port={self.port} ns={self.ns} "
+                         f"mode={'realtime' if self.realtime else 'lockstep'}")
+                if not self._start_all(alive):
+                    return self._finish(book, wall0, EXIT_SERVICE_FAILED)
+                last_line = 0.0
+                while not self.interrupted and self.failed is None and not book.over:
+                    for _, m in bus.recv(timeout=0.1):
+                        book.take(m)
+                    self._watch_children()
+                    if time.monotonic() - last_line > 0.5:
+                        last_line = time.monotonic()
+                        self._status_line(book)
+                # Messages of ticks up to the end may still be in flight: drain briefly.
+                drain = time.monotonic() + 0.3
+                while time.monotonic() < drain:
+                    for _, m in bus.recv(timeout=0.05):
+                        book.take(m)
+                if not self.quiet and sys.stderr.isatty():
+                    sys.stderr.write("\n")
+                code = EXIT_SERVICE_FAILED if self.failed else None
+                self.stop_all()
+                return self._finish(book, wall0, code)
+        finally:
+            self.stop_all()
+            signal.signal(signal.SIGINT, prev)
+            self.log.close()
+
+    def _on_sigint(self, signum, frame) -> None:
+        self.interrupted = True
+
+    def _start_all(self, alive) -> bool:
+        for c in self.children:
+            c.start(self.env)
+            self.say(f"event=spawn service={c.name} pid={c.proc.pid}")
+            deadline = time.monotonic() + self.stack.readiness_timeout
+            while c.name not in alive.alive:
+                if self.interrupted or not c.running or time.monotonic() > deadline:
+                    why = "interrupted" if self.interrupted else (
+                        f"exited with code {c.proc.poll()}" if not c.running else "not ready in time")
+                    self.say(f"event=not_ready service={c.name} reason={why}")
+                    if not self.interrupted:
+                        self.failed = c.name
+                        sys.stderr.write(f"flexform: {c.name} {why}; see {c.log_path}\n")
+                    return False
+                time.sleep(0.02)
+            self.say(f"event=ready service={c.name} pid={c.proc.pid}")
+        return True
+
+    def _watch_children(self) -> None:
+        now = time.monotonic()
+        for c in self.children:
+            if c.running:
+                continue
+            if c.next_start:
+                if now >= c.next_start:
+                    c.next_start = 0.0
+                    c.start(self.env)
+                    self.say(f"event=restart service={c.name} pid={c.proc.pid} restarts={c.restarts}")
+                continue
+            code = c.proc.poll()
+            spec = c.spec
+            want = spec.restart == "always" or (spec.restart == "on-failure" and code != 0)
+            self.say(f"event=exit service={c.name} pid={c.proc.pid} code={code}")
+            if spec.required or (want and c.restarts >= spec.max_restarts):
+                self.failed = c.name
+                sys.stderr.write(f"\nflexform: {c.name} exited (code {code}) "
+                                 f"{'and is required' if spec.required else 'past its restart budget'}; "
+                                 f"see {c.log_path}\n")
+                return
+            if want:
+                c.next_start = now + min(spec.backoff_s * 2**c.restarts, spec.backoff_cap_s)
+                c.restarts += 1
+            else:  # stays down ("never"): the safety behaviour covers its absence
+                c.next_start = float("inf")
+
+    def _status_line(self, book: Books) -> None:
+        if self.quiet:
+            return
+        restarts = sum(c.restarts for c in self.children)
+        s = book.last_status
+        line = (f"t={book.t:6.2f}s  gamma={s.gamma if s else float('nan'):.2e}  "
+                f"|e_g|={s.e_g_norm if s else float('nan'):6.3f} m  "
+                f"min_d={book.min_d:5.3f} m  QP={s.qp_ms if s else float('nan'):5.2f} ms  restarts={restarts}")
+        if sys.stderr.isatty():
+            sys.stderr.write("\r" + line)
+            sys.stderr.flush()
+
+    def stop_all(self) -> None:
+        """Reverse order: SIGINT, then SIGTERM after 5 s, then SIGKILL after 5 more."""
+        for c in reversed(self.children):
+            c.next_start = 0.0
+            if not c.running:
+                continue
+            for sig, wait in ((signal.SIGINT, STOP_GRACE_S), (signal.SIGTERM, STOP_GRACE_S), (signal.SIGKILL, 5.0)):
+                try:
+                    c.proc.send_signal(sig)
+                except ProcessLookupError:
+                    break
+                try:
+                    c.proc.wait(timeout=wait)
+                    break
+                except subprocess.TimeoutExpired:
+                    self.say(f"event=stop_escalate service={c.name} pid={c.proc.pid} signal={sig.name}")
+            self.say(f"event=stopped service={c.name} pid={c.proc.pid} code={c.proc.poll()}")
+
+    # ------------------------------------------------------------------ summary
+
+    def _finish(self, book: Books, wall0: float, code: int | None) -> int:
+        wall = time.monotonic() - wall0
+        s = book.summary(self)
+        s["wall_s"] = round(wall, 3)
+        run_wall = book.wall_span()
+        s["stack"]["wall_s"] = round(wall, 3)
+        s["stack"]["realtime_factor"] = round(book.t / run_wall, 3) if run_wall > 0 else None
+        (self.run_dir / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+        if code is None:
+            safe = not any(s["violations"].values()) and not any(s["contacts"].values())
+            code = EXIT_OK if (s["reached"] and safe and not self.interrupted) else EXIT_UNSAFE
+        self.say(f"event=end code={code} reached={s['reached']} interrupted={self.interrupted}")
+        return code
+
+
+class Books:
+    """The run's bookkeeping from ground truth (world/truth) and controller/status."""
+
+    def __init__(self, sc: Scenario, hold_s: float):
+        self.sc, self.hold = sc, hold_s
+        self.metrics = RunMetrics(sc)
+        self.radii = np.array([o.radius for o in sc.obstacles])
+        self.t = 0.0
+        self.last_tick = -1
+        self.last_status = None
+        self.t_reached: float | None = None
+        self.qp_ms: list[float] = []
+        self.tick_ms: list[float] = []
+        self.max_strain = 0.0
+        self.done = False
+        self.first_wall: float | None = None
+        self.last_wall = 0.0
+        self.statuses = 0
+        self.infeasible = 0
+        self.fallbacks = 0
+        self.end_tick: int | None = None  # tick at which the run was over (from message content)
+        self.streams: dict[str, list[tuple]] = {"state": [], "cmd": []}
+        self.final_P: list | None = None
+
+    @property
+    def min_d(self) -> float:
+        v = [x for x in (self.metrics.min_dist["agent_agent"], self.metrics.min_dist["agent_obstacle"])
+             if np.isfinite(x)]
+        return min(v) if v else float("nan")
+
+    def take(self, m) -> None:
+        from common.messages import Cmd, ControllerStatus, Event, State, Truth
+
+        if isinstance(m, State | Cmd):
+            # what the robots reported and were told, without the wall-clock stamp
+            data = (m.tick, m.robot, *m.p, *m.v) if isinstance(m, State) else (m.tick, m.robot, *m.u)
+            self.streams["state" if isinstance(m, State) else "cmd"].append(data)
+            return
+        if self.end_tick is not None and m.tick > self.end_tick:
+            return
+        if isinstance(m, Truth) and m.tick > self.last_tick:
+            self.final_P = m.robots
+            now = time.monotonic()
+            self.first_wall = self.first_wall or now
+            self.last_wall = now
+            self.last_tick, self.t = m.tick, m.t
+            P = np.array(m.robots, float).T
+            Q = np.array(m.obstacles, float).T.reshape(2, -1)
+            self.metrics.update(m.t, P, Q, self.radii[: Q.shape[1]], False, physics_contacts={
+                "agent_agent": m.contact_agent_agent, "agent_obstacle": m.contact_agent_obstacle,
+                "object_obstacle": m.contact_object_obstacle})
+            self.max_strain = max(self.max_strain, m.max_strain)
+            if self.end_tick is None and m.t >= self.sc.t_max - 1e-9:
+                self.end_tick = m.tick
+        elif isinstance(m, ControllerStatus):
+            self.last_status = m
+            self.statuses += 1
+            self.infeasible += m.infeasible
+            self.fallbacks += bool(m.fallback)
+            self.qp_ms.append(m.qp_ms)
+            self.tick_ms.append(m.tick_ms)
+            if m.reached:
+                self.t_reached = m.t if self.t_reached is None else self.t_reached
+            else:
+                self.t_reached = None
+            # decided from message content alone, so a lockstep run ends on the same tick every time
+            if self.end_tick is None and self.t_reached is not None and m.t - self.t_reached >= self.hold - 1e-9:
+                self.end_tick = m.tick
+        elif isinstance(m, Event) and m.kind == "done":
+            self.done = True
+            self.end_tick = m.tick if self.end_tick is None else self.end_tick
+
+    def wall_span(self) -> float:
+        return (self.last_wall - self.first_wall) if self.first_wall else 0.0
+
+    @property
+    def over(self) -> bool:
+        return self.end_tick is not None
+
+    def digests(self) -> dict[str, str]:
+        """sha256 of the state and command streams up to the end tick, in (tick, robot) order."""
+        import hashlib
+
+        out = {}
+        for name, rows in self.streams.items():
+            h = hashlib.sha256()
+            end = self.end_tick if self.end_tick is not None else self.last_tick
+            for row in sorted(set(r for r in rows if r[0] <= end)):
+                h.update(repr(row).encode())
+            out[name] = h.hexdigest()
+        return out
+
+    def summary(self, sup: Supervisor) -> dict:
+        st = self.last_status
+        stats = read_stats(sup.run_dir)
+        drivers = [v for k, v in stats.items() if k.startswith("driver-")]
+        lat_p50 = [d["state_to_cmd_ms"]["p50"] for d in drivers if d.get("state_to_cmd_ms", {}).get("p50") is not None]
+        lat_p99 = [d["state_to_cmd_ms"]["p99"] for d in drivers if d.get("state_to_cmd_ms", {}).get("p99") is not None]
+        ctrl = stats.get("controller", {})
+        world = stats.get("world", {})
+        return {
+            "schema_version": SCHEMA_VERSION,
+            "scenario": self.sc.name,
+            "mode": "realtime" if sup.realtime else "lockstep",
+            "n_robots": self.sc.n,
+            "form": self.sc.cbf.form,
+            "cbf": self.sc.cbf.enabled,
+            "backend": _arg(sup, "controller", "--backend", "cvxpy"),
+            "seed": sup.seed,
+            "dt": self.sc.dt,
+            "t_max": self.sc.t_max,
+            "interrupted": sup.interrupted,
+            "failed_service": sup.failed,
+            "reached": self.t_reached is not None and st is not None and st.t - self.t_reached >= self.hold,
+            "t_reached": None if self.t_reached is None else round(self.t_reached, 4),
+            "t_end": round(self.t, 4),
+            "final": {"gamma": st.gamma, "e_s": st.e_s, "e_theta": st.e_theta, "e_g": st.e_g_norm,
+                      "P": self.final_P} if st else None,
+            **self.metrics.safety(),
+            "max_strain": round(self.max_strain, 6),
+            "controller": {"ticks": self.statuses, "tick_ms": tick_stats(self.tick_ms),
+                           "qp_ms": tick_stats(self.qp_ms), "infeasible": self.infeasible,
+                           "fallbacks": self.fallbacks, "brakes": ctrl.get("brakes")},
+            "stack": {
+                "services": {c.name: {"restarts": c.restarts, "pids": c.pids,
+                                      "rejected": int(sum(stats.get(c.name, {}).get("rejected", {}).values()))}
+                             for c in sup.children},
+                "restarts": sum(c.restarts for c in sup.children),
+                "rejected": int(sum(sum(v.get("rejected", {}).values()) for v in stats.values())),
+                "state_to_cmd_ms": {"p50": round(float(np.median(lat_p50)), 4) if lat_p50 else None,
+                                    "p99": round(float(max(lat_p99)), 4) if lat_p99 else None},
+                "deadline_misses": world.get("late_ticks", 0),
+                "absent_robot_ticks": world.get("absent_robot_ticks", 0),
+                "digests": self.digests(),
+            },
+        }
+
+
+def _arg(sup: Supervisor, service: str, flag: str, default: str) -> str:
+    for c in sup.children:
+        if c.spec.name == service and flag in c.argv:
+            return c.argv[c.argv.index(flag) + 1]
+    return default
+
+
+def read_stats(run_dir: Path) -> dict[str, dict]:
+    out = {}
+    for f in sorted((run_dir / "stats").glob("*.json")):
+        try:
+            out[f.stem] = json.loads(f.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+    return out

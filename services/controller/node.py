@@ -1,0 +1,140 @@
+"""Controller node: robot states + obstacle tracks -> commands, once per tick.
+
+Tick K is computed once the state(K) of every live robot and tracks(K) have
+crossed Zenoh (lockstep), or a fraction of a period after the first state of
+tick K (realtime), or when the wall deadline passes. Missing inputs never stop
+it (DESIGN §5): a robot state older than K is predicted forward with the
+double-integrator model (the last command while the driver would still hold
+it, braking after), and obstacles are extrapolated from their tracks with their
+radii inflated by the distance they could have moved unseen.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+
+import numpy as np
+
+from common.braking import brake
+from common.bus import Bus
+from common.messages import Cmd, ControllerStatus, State, Target, Tracks
+from common.node import StatsFile, load_or_exit, node_parser, setup_logging
+from services.controller.cbf_rows import Obstacles
+from services.controller.core import Controller
+
+SERVICE = "controller"
+BIG_H = 1e9  # stands for +inf in status messages (JSON has no inf)
+
+
+def predict_state(p, v, u_last, ticks: int, hold: int, alpha: float, dt: float):
+    """Double integrator forward `ticks` periods: u_last for `hold` of them, then braking."""
+    p, v = np.array(p, float), np.array(v, float)
+    for k in range(min(ticks, 10_000)):
+        u = u_last if k < hold else brake(v, alpha, dt)
+        p, v = p + v * dt + 0.5 * u * dt * dt, v + u * dt
+    return p, v
+
+
+def obstacles_from_tracks(msg: Tracks | None, extra_s: float) -> Obstacles:
+    """Tracks extrapolated `extra_s` seconds, radii inflated by 3 sigma + the distance moved unseen."""
+    if msg is None or not msg.tracks:
+        return Obstacles.empty()
+    p = np.array([tr.p for tr in msg.tracks], float).T
+    v = np.array([tr.v for tr in msg.tracks], float).T
+    r = np.array([tr.r for tr in msg.tracks], float)
+    cov = np.array([tr.cov for tr in msg.tracks], float).reshape(-1, 4, 4)
+    sigma_p = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[:, :2, :2])[:, -1], 0.0))
+    sigma_v = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[:, 2:, 2:])[:, -1], 0.0))
+    # the extrapolation p + v extra_s covers the expected motion; 3 sigma covers the rest
+    inflate = 3.0 * (sigma_p + sigma_v * extra_s)
+    return Obstacles(p + v * extra_s, v, r, np.minimum(inflate, 2.0))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = node_parser(SERVICE)
+    p.add_argument("--backend", choices=("cvxpy", "daqp"), default="cvxpy")
+    p.add_argument("--form", choices=("paper", "sound"))
+    p.add_argument("--cmd-timeout", type=int, default=3, help="the drivers' watchdog, in control periods")
+    args = p.parse_args(argv)
+    log = setup_logging(SERVICE)
+    sc = load_or_exit(args, SERVICE)
+    n, dt = sc.n, sc.dt
+    ctrl = Controller(sc, backend=args.backend, form=args.form)
+    mode = "realtime" if args.realtime else "lockstep"
+    wait_s = 0.3 * dt if args.realtime else args.deadline
+    stats = StatsFile(SERVICE)
+    tick_ms: list[float] = []
+    with Bus(SERVICE, args.ns) as bus:
+        bus.install_signal_handlers()
+        T = bus.topics
+        bus.subscribe(T.state(), State, n_robots=n)
+        bus.subscribe(T.tracks(), Tracks)
+        bus.subscribe(T.target(), Target, n_robots=n)
+        pub_cmd = [bus.publisher(T.cmd(i), Cmd) for i in range(n)]
+        pub_status = bus.publisher(T.status(), ControllerStatus)
+        drivers = bus.watch_alive("driver-*")
+        tracker = bus.watch_alive("tracker")
+        bus.announce()
+        log.info("event=start pid=%d mode=%s backend=%s form=%s", os.getpid(), mode, args.backend, ctrl.form)
+        states: dict[int, State] = {}
+        tracks: Tracks | None = None
+        U_last = np.zeros((2, n))
+        U_tick = np.full(n, -(10**9))
+        done_tick, K, first_seen = -1, -1, 0.0
+        while not bus.stopping:
+            for _, m in bus.recv(timeout=0.05 if K <= done_tick else min(wait_s, 0.01)):
+                if isinstance(m, State):
+                    if m.robot not in states or m.tick > states[m.robot].tick:
+                        states[m.robot] = m
+                    if m.tick > K:
+                        K, first_seen = m.tick, time.monotonic()
+                elif isinstance(m, Tracks):
+                    if tracks is None or m.tick >= tracks.tick:
+                        tracks = m
+                elif isinstance(m, Target):
+                    ctrl.set_target(np.array(m.P_d, float).T, m.s_d, m.theta_d)
+                    log.info("event=target tick=%d s_d=%g theta_d=%g", m.tick, m.s_d, m.theta_d)
+            if K <= done_tick or len(states) < n:
+                continue
+            live = drivers.alive
+            complete = all(bus.last_tick.get(T.state(i), -1) >= K for i in range(n) if f"driver-{i}" in live)
+            complete &= ("tracker" not in tracker.alive) or bus.last_tick.get(T.tracks(), -1) >= K
+            if not complete and time.monotonic() - first_seen < wait_s:
+                continue
+            t0 = time.perf_counter()
+            P, Pdot = np.zeros((2, n)), np.zeros((2, n))
+            for i, s in states.items():
+                if s.tick >= K:
+                    P[:, i], Pdot[:, i] = s.p, s.v
+                else:  # stale: predict forward (DESIGN §5)
+                    hold = max(0, args.cmd_timeout - (s.tick - U_tick[i]))
+                    P[:, i], Pdot[:, i] = predict_state(s.p, s.v, U_last[:, i], K - s.tick, hold,
+                                                        float(sc.alpha[i]), dt)
+            extra = 0.0 if tracks is None else max(K - tracks.tick, 0) * dt
+            U, d = ctrl.step(P, Pdot, obstacles_from_tracks(tracks, extra), K * dt)
+            t = K * dt
+            for i in range(n):
+                pub_cmd[i].put(Cmd(tick=K, t=t, robot=i, u=U[:, i].tolist(), fallback=d.fallback))
+            U_last[:], U_tick[:] = U, K
+            ms = (time.perf_counter() - t0) * 1e3
+            tick_ms.append(ms)
+            pub_status.put(ControllerStatus(
+                tick=K, t=t, gamma=d.gamma, e_s=d.e_s, e_theta=d.e_theta, e_g=d.e_g.tolist(),
+                e_g_norm=d.e_g_norm, min_h={k: (v if math.isfinite(v) else BIG_H) for k, v in d.min_h.items()},
+                qp_ms=d.solve_ms, tick_ms=ms, slack=d.slack, fallback=d.fallback, infeasible=d.infeasible,
+                active=[list(a) for a in d.active[:64]], reached=d.reached, mode=mode))
+            done_tick = K
+            stats.write(_stats(ctrl, bus, tick_ms))
+        stats.write(_stats(ctrl, bus, tick_ms), force=True)
+        log.info("event=stop ticks=%d infeasible=%d fallbacks=%d", ctrl.stats["ticks"],
+                 ctrl.stats["infeasible"], ctrl.stats["fallbacks"])
+    return 0
+
+
+def _stats(ctrl: Controller, bus: Bus, tick_ms: list[float]) -> dict:
+    a = np.asarray(tick_ms[-50000:]) if tick_ms else np.zeros(1)
+    return {"service": SERVICE, **ctrl.stats, "rejected": dict(bus.rejected),
+            "tick_ms": {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+                        "max": float(a.max())}}

@@ -1,0 +1,5 @@
+import sys
+
+from services.driver.node import main
+
+sys.exit(main())

@@ -1,0 +1,96 @@
+"""Driver node: one per robot (`python -m services.driver --robot I`).
+
+odom(k) from the world -> state(k) to the controller; cmd(k) from the
+controller -> checked by the core -> actuation(k) to the world. Lockstep: after
+reporting state(k) it waits for cmd(k) while the controller is alive (or until
+the wall deadline), then actuates; with no fresh command the core brakes.
+Realtime: state on every odom, actuation on every odom and every command.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+from common.bus import Bus
+from common.messages import Actuation, Cmd, Odom, State
+from common.node import StatsFile, load_or_exit, node_parser, setup_logging
+from services.driver.core import DriverCore
+
+
+def percentiles(xs: list[float]) -> dict:
+    if not xs:
+        return {"p50": None, "p99": None, "n": 0}
+    a = np.asarray(xs)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": len(xs)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = node_parser("driver")
+    p.add_argument("--robot", type=int, required=True, help="robot index, 0-based")
+    p.add_argument("--cmd-timeout", type=int, default=3, help="control periods without a fresh command before braking")
+    args = p.parse_args(argv)
+    service = f"driver-{args.robot}"
+    log = setup_logging(service)
+    sc = load_or_exit(args, service)
+    i = args.robot
+    if not 0 <= i < sc.n:
+        p.error(f"--robot {i} outside [0, {sc.n}) for scenario {sc.name}")
+    core = DriverCore(i, float(sc.alpha[i]), sc.dt, args.cmd_timeout, realtime=args.realtime)
+    stats = StatsFile(service)
+    latency_ms: list[float] = []
+    sent_at: dict[int, float] = {}  # tick -> wall time state(tick) was published
+    with Bus(service, args.ns) as bus:
+        bus.install_signal_handlers()
+        T = bus.topics
+        bus.subscribe(T.odom(i), Odom, n_robots=sc.n)
+        cmd_sub = bus.subscribe(T.cmd(i), Cmd, n_robots=sc.n)
+        pub_state = bus.publisher(T.state(i), State)
+        pub_act = bus.publisher(T.actuation(i), Actuation)
+        ctrl = bus.watch_alive("controller")
+        bus.announce()
+        log.info("event=start pid=%d robot=%d mode=%s", os.getpid(), i, "realtime" if args.realtime else "lockstep")
+
+        def take_cmds(deliveries) -> None:
+            now = time.monotonic()
+            for _, m in deliveries:
+                ok, reason = core.on_cmd(m.tick, m.seq, m.u, now=now if args.realtime else None)
+                if m.tick in sent_at:
+                    latency_ms.append((now - sent_at.pop(m.tick)) * 1e3)
+                if not ok and reason not in ("duplicate",):
+                    log.info("event=cmd_rejected tick=%d reason=%s", m.tick, reason)
+
+        def actuate(tick: int, t: float) -> None:
+            u, braking = core.actuation(time.monotonic() if args.realtime else tick)
+            pub_act.put(Actuation(tick=tick, t=t, robot=i, u=u.tolist(), braking=braking))
+
+        last = None
+        while not bus.stopping:
+            for _, m in bus.recv(timeout=0.2):
+                if isinstance(m, Cmd):
+                    take_cmds([(None, m)])
+                    if args.realtime and last is not None:
+                        actuate(last.tick, last.t)  # act on a new command at once
+                    continue
+                if core.on_odom(m.tick, m.t, m.p, m.v) is None:
+                    continue
+                last = m
+                pub_state.put(State(tick=m.tick, t=m.t, robot=i, p=m.p, v=m.v))
+                sent_at[m.tick] = time.monotonic()
+                if len(sent_at) > 1000:
+                    sent_at.pop(min(sent_at))
+                if not args.realtime:
+                    deadline = time.monotonic() + args.deadline
+                    while (not bus.stopping and bus.last_tick.get(T.cmd(i), -1) < m.tick
+                           and "controller" in ctrl.alive and time.monotonic() < deadline):
+                        take_cmds(cmd_sub.recv(timeout=0.05))
+                    take_cmds(cmd_sub.poll())
+                actuate(m.tick, m.t)
+            stats.write({"service": service, **core.stats(), "rejected": dict(bus.rejected),
+                         "state_to_cmd_ms": percentiles(latency_ms[-20000:])})
+        stats.write({"service": service, **core.stats(), "rejected": dict(bus.rejected),
+                     "state_to_cmd_ms": percentiles(latency_ms[-20000:])}, force=True)
+        log.info("event=stop %s", " ".join(f"{k}={v}" for k, v in core.stats().items()))
+    return 0

@@ -1,0 +1,47 @@
+"""Tracker node: obstacle detections(k) -> tracks(k), every tick.
+
+It publishes on every detections message, also when nothing was seen (the
+filter then predicts), so the controller always knows a tick's tracks are in.
+"""
+
+from __future__ import annotations
+
+import os
+
+from common.bus import Bus
+from common.messages import Detections, Track, Tracks
+from common.node import StatsFile, load_or_exit, node_parser, setup_logging
+from services.tracker.core import TrackerCore
+
+SERVICE = "tracker"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = node_parser(SERVICE)
+    p.add_argument("--drop-after", type=float, default=1.0, help="drop a track unseen this long [s]")
+    args = p.parse_args(argv)
+    log = setup_logging(SERVICE)
+    sc = load_or_exit(args, SERVICE)
+    # the sensor's noise, floored: a zero-noise sensor would make the filter singular
+    core = TrackerCore(sc.dt, sigma_meas=max(sc.sensors.detection_sigma, 1e-3), drop_after=args.drop_after,
+                       r_default=max((o.radius for o in sc.obstacles), default=0.5))
+    stats = StatsFile(SERVICE)
+    with Bus(SERVICE, args.ns) as bus:
+        bus.install_signal_handlers()
+        bus.subscribe(bus.topics.detections(), Detections)
+        pub = bus.publisher(bus.topics.tracks(), Tracks)
+        bus.announce()
+        log.info("event=start pid=%d mode=%s", os.getpid(), "realtime" if args.realtime else "lockstep")
+        while not bus.stopping:
+            for _, m in bus.recv(timeout=0.2):
+                tracks = core.update(m.t, [(d.id, d.p, d.r) for d in m.obstacles])
+                pub.put(Tracks(tick=m.tick, t=m.t, tracks=[
+                    Track(id=tr.id, p=tr.p.tolist(), v=tr.v.tolist(), r=tr.r, cov=tr.cov.ravel().tolist(),
+                          age=tr.age) for tr in tracks]))
+            stats.write({"service": SERVICE, "rejected": dict(bus.rejected),
+                         "detections_rejected": dict(core.rejected), "resets": core.resets, "dropped": core.dropped})
+        stats.write({"service": SERVICE, "rejected": dict(bus.rejected),
+                     "detections_rejected": dict(core.rejected), "resets": core.resets,
+                     "dropped": core.dropped}, force=True)
+        log.info("event=stop resets=%d dropped=%d", core.resets, core.dropped)
+    return 0

@@ -1,0 +1,128 @@
+"""World node: the plant on the bus. The world is the clock.
+
+Lockstep tick k: publish clock(k), odom(i, k), detections(k), truth(k) (and the
+sheet every n ticks); wait until every live driver's actuation(k) has crossed
+Zenoh (or its token is gone, or the wall deadline passed: that robot brakes,
+its onboard watchdog); step the physics. Realtime: step on the wall clock with
+the newest actuation of each robot, braking robots whose actuation is stale.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+from common.bus import Bus
+from common.messages import Actuation, Clock, Detection, Detections, Event, Odom, Sheet, Truth
+from common.node import StatsFile, load_or_exit, node_parser, setup_logging
+from services.world.core import World
+
+SERVICE = "world"
+
+
+def truth_msg(world: World, tr) -> Truth:
+    sc = world.scenario
+    P, _ = world.odom()
+    Q = [o.state(world.t)[0].tolist() for o in sc.obstacles]
+
+    def fin(x: float) -> float | None:  # JSON has no inf: "undefined" is None
+        return float(x) if np.isfinite(x) else None
+
+    return Truth(tick=tr.tick, t=tr.t, min_dist_agent_agent=fin(tr.d_min_agent),
+                 min_dist_agent_obstacle=fin(tr.d_min_obstacle), max_pair_dist=fin(tr.d_max_pair),
+                 contact_agent_agent=len(tr.robot_robot), contact_agent_obstacle=len(tr.robot_obstacle),
+                 contact_object_obstacle=len(tr.object_obstacle), max_strain=float(tr.max_strain),
+                 robots=P.T.tolist(), obstacles=Q)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = node_parser(SERVICE)
+    p.add_argument("--wait-for", default="", help="comma-separated services to wait for before tick 0")
+    p.add_argument("--ready-timeout", type=float, default=60.0)
+    args = p.parse_args(argv)
+    log = setup_logging(SERVICE)
+    sc = load_or_exit(args, SERVICE)
+    world = World(sc, seed=sc.seed)
+    n, dt = sc.n, sc.dt
+    stats = StatsFile(SERVICE)
+    with Bus(SERVICE, args.ns) as bus:
+        bus.install_signal_handlers()
+        T = bus.topics
+        pub_clock = bus.publisher(T.clock(), Clock)
+        pub_odom = [bus.publisher(T.odom(i), Odom) for i in range(n)]
+        pub_det = bus.publisher(T.detections(), Detections)
+        pub_truth = bus.publisher(T.truth(), Truth)
+        pub_sheet = bus.publisher(T.sheet(), Sheet, reliable=False)
+        pub_event = bus.publisher(T.events(), Event)
+        act_sub = bus.subscribe(T.actuation(), Actuation, n_robots=n)
+        alive = bus.watch_alive("driver-*")
+        bus.announce()
+        log.info("event=start pid=%d mode=%s n=%d dt=%g", os.getpid(),
+                 "realtime" if args.realtime else "lockstep", n, dt)
+        wanted = [s for s in args.wait_for.split(",") if s]
+        if wanted:
+            everyone = bus.watch_alive("*")
+            if not everyone.wait_for(wanted, args.ready_timeout):
+                log.error("event=not_ready missing=%s", sorted(set(wanted) - everyone.alive))
+                return 3
+        U = np.zeros((2, n))
+        got_tick = np.full(n, -1)  # tick of the newest actuation per robot
+        got_at = np.zeros(n)  # wall time it arrived (realtime staleness)
+        absent_ticks = 0
+        t_wall0 = time.monotonic()
+        tr = world.truth()
+
+        def take(deliveries):
+            for _, m in deliveries:
+                if m.tick >= got_tick[m.robot]:
+                    got_tick[m.robot], U[:, m.robot], got_at[m.robot] = m.tick, m.u, time.monotonic()
+
+        while not bus.stopping:
+            k, t = world.tick, world.t
+            if t > sc.t_max + 1e-9:  # the run is over: say so once, then idle until stopped
+                pub_event.put(Event(tick=k, t=t, kind="done", detail="t_max reached"))
+                log.info("event=done tick=%d t=%.3f", k, t)
+                while not bus.stopping:
+                    bus.recv(timeout=0.2)
+                break
+            P, Pdot = world.odom()
+            pub_clock.put(Clock(tick=k, t=t, dt=dt))
+            for i in range(n):
+                pub_odom[i].put(Odom(tick=k, t=t, robot=i, p=P[:, i].tolist(), v=Pdot[:, i].tolist()))
+            pub_det.put(Detections(tick=k, t=t, obstacles=[Detection(id=j, p=q.tolist(), r=r)
+                                                             for j, q, r in world.detections()]))
+            pub_truth.put(truth_msg(world, tr))
+            if k % sc.sheet.publish_every == 0:
+                X, strain = world.sheet_state()
+                nx, ny = sc.sheet.grid
+                pub_sheet.put(Sheet(tick=k, t=t, nx=nx, ny=ny, positions=X.tolist(),
+                                    strain_max=float(max(strain.max(), 0.0)), strains=strain.tolist()))
+            if tr.contact:
+                pub_event.put(Event(tick=k, t=t, kind="contact", detail=str(tr.counts)))
+            if args.realtime:
+                deadline = t_wall0 + (k + 1) * dt
+                while not bus.stopping and (left := deadline - time.monotonic()) > 0:
+                    take(act_sub.recv(timeout=left))
+                take(act_sub.poll())
+                present = (time.monotonic() - got_at) < 3 * dt
+            else:
+                deadline = time.monotonic() + args.deadline
+                while not bus.stopping:
+                    take(act_sub.poll())
+                    live = np.array([f"driver-{i}" in alive.alive for i in range(n)])
+                    arrived = np.array([bus.last_tick.get(T.actuation(i), -1) >= k for i in range(n)])
+                    if np.all(arrived | ~live) or time.monotonic() > deadline:
+                        break
+                    take(act_sub.recv(timeout=min(0.05, max(deadline - time.monotonic(), 0.0))))
+                present = got_tick >= k
+            absent_ticks += int(np.sum(~present))
+            tr = world.step(U.copy(), present)
+            stats.write({"service": SERVICE, "tick": world.tick, "t": world.t,
+                         "absent_robot_ticks": absent_ticks, "rejected": dict(bus.rejected),
+                         "wall_s": time.monotonic() - t_wall0})
+        stats.write({"service": SERVICE, "tick": world.tick, "t": world.t, "absent_robot_ticks": absent_ticks,
+                     "rejected": dict(bus.rejected), "wall_s": time.monotonic() - t_wall0}, force=True)
+        log.info("event=stop tick=%d t=%.3f absent_robot_ticks=%d", world.tick, world.t, absent_ticks)
+    return 0

@@ -1,0 +1,283 @@
+"""The deformable sheet as pure numpy: grid, grasp points, rest lengths, spring law, contacts.
+
+No Pymunk here: `core.World` owns the bodies and calls these vectorised functions each
+substep (forces) and each control tick (strain, sheet-obstacle contact).
+
+Spring law (force along the spring, positive = tension), lengths L:
+    taut       L > L_rest              k_tension * (L - L_rest) + damping * dL/dt
+    slack      L_slack <= L <= L_rest  0 (the sheet sags or folds out of plane)
+    pushed in  L < L_slack             k_compression * (L - L_slack) + damping * kc/kt * dL/dt
+L_rest is the taut length; L_slack the length at the start formation. With taut_at="start"
+they coincide (plain bilinear spring); with taut_at="d_max" the sheet is larger than the start
+formation and hangs slack between the two, so a slack sheet puts no force on the robots.
+Damping scales with the stiffness (same damping ratio both ways): a folding sheet is as weak
+in viscous push-back as in elastic push-back.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import eigsh
+
+from common.config import Sheet
+
+
+@dataclass(frozen=True)
+class SheetModel:
+    """Geometry of the sheet at the start formation (particle k, spring s, robot i)."""
+
+    X0: np.ndarray  # K x 2 start particle positions (grasped particles sit on their robot)
+    edges: np.ndarray  # S x 2 particle indices: structural then shear springs
+    cells: np.ndarray  # T x 3 particle indices: two triangles per grid cell (the footprint)
+    grasp: np.ndarray  # N: particle held by robot i
+    L_rest: np.ndarray  # S taut length (strain 0)
+    L_slack: np.ndarray  # S length at the start formation (compression acts below it)
+    scale: float  # L_rest / L_slack
+    W_sag: np.ndarray  # K x N mean-value coordinates of the particles in the start polygon
+
+    @property
+    def n_particles(self) -> int:
+        return self.X0.shape[0]
+
+
+def grid_edges(nx: int, ny: int) -> np.ndarray:
+    """Structural (x, y neighbours) and shear (both cell diagonals) springs of an nx x ny grid.
+
+    Particle index k = j * nx + i for column i, row j.
+    """
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    structural = [
+        np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], axis=1),
+        np.stack([idx[:-1, :].ravel(), idx[1:, :].ravel()], axis=1),
+    ]
+    shear = [
+        np.stack([idx[:-1, :-1].ravel(), idx[1:, 1:].ravel()], axis=1),
+        np.stack([idx[:-1, 1:].ravel(), idx[1:, :-1].ravel()], axis=1),
+    ]
+    return np.concatenate(structural + shear).astype(np.intp)
+
+
+def grid_cells(nx: int, ny: int) -> np.ndarray:
+    """Two triangles per grid cell, split along a shear spring so every side is a spring."""
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    k00, k10 = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    k01, k11 = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    return np.concatenate([np.stack([k00, k10, k11], axis=1),
+                           np.stack([k00, k11, k01], axis=1)]).astype(np.intp)
+
+
+def grasp_points(X: np.ndarray, nx: int, ny: int, P: np.ndarray) -> np.ndarray:
+    """Each robot (P: N x 2) holds its nearest boundary particle; no particle is held twice."""
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny))
+    boundary = np.flatnonzero(((i == 0) | (i == nx - 1) | (j == 0) | (j == ny - 1)).ravel())
+    if len(boundary) < len(P):
+        raise ValueError(f"sheet grid {nx}x{ny} has {len(boundary)} boundary particles "
+                         f"for {len(P)} robots")
+    D = np.linalg.norm(P[:, None, :] - X[None, boundary, :], axis=2)
+    grasp = np.full(len(P), -1, dtype=np.intp)
+    # Greedy on the globally closest pair: exact for robots on grid nodes, fair otherwise.
+    for _ in range(len(P)):
+        r, b = np.unravel_index(np.argmin(D), D.shape)
+        grasp[r] = boundary[b]
+        D[r, :] = np.inf
+        D[:, b] = np.inf
+    return grasp
+
+
+def build_sheet(start: np.ndarray, sheet: Sheet, d_max: float) -> SheetModel:
+    """Grid over the start formation's bounding box (start: 2 x N), grasped at the boundary."""
+    nx, ny = sheet.grid
+    P = start.T
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], nx), np.linspace(lo[1], hi[1], ny))
+    X0 = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    grasp = grasp_points(X0, nx, ny, P)
+    X0[grasp] = P  # the grasped particle is the robot's grasp point
+    edges = grid_edges(nx, ny)
+    L_slack = np.linalg.norm(X0[edges[:, 1]] - X0[edges[:, 0]], axis=1)
+    if np.any(L_slack <= 0):
+        raise ValueError("sheet has a zero-length spring (robots share a grid node?)")
+    scale = 1.0
+    if sheet.taut_at == "d_max":
+        d_far = np.linalg.norm(P[:, None] - P[None], axis=2).max()
+        # Uniform scale: springs on the line of the farthest grasp pair reach rest length when
+        # those robots are d_max apart. Never below 1: the start is never pre-stretched.
+        scale = max(d_max / d_far, 1.0)
+    return SheetModel(X0=X0, edges=edges, cells=grid_cells(nx, ny), grasp=grasp,
+                      L_rest=scale * L_slack, L_slack=L_slack, scale=scale, W_sag=sag_weights(X0, P))
+
+
+def sag_weights(X0: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Mean-value coordinates (Floater 2003) of each particle (X0: K x 2) w.r.t. the robot
+    polygon (P: N x 2) at the start: K x N, rows sum to 1; reproduce X0 exactly.
+
+    The sheet's top view sags toward the grasp polygon: each particle is pulled toward the
+    same combination of the robots' current positions (see `sag_forces`).
+    """
+    K, N = len(X0), len(P)
+    W = np.zeros((K, N))
+    for k, x in enumerate(X0):
+        d = P - x
+        r = np.hypot(d[:, 0], d[:, 1])
+        if r.min() < 1e-9:  # on a vertex
+            W[k, int(np.argmin(r))] = 1.0
+            continue
+        nxt = np.roll(np.arange(N), -1)
+        cross = d[:, 0] * d[nxt, 1] - d[:, 1] * d[nxt, 0]
+        dot = (d * d[nxt]).sum(axis=1)
+        alpha = np.arctan2(cross, dot)  # signed angle at x from vertex i to i+1
+        on_edge = np.flatnonzero((np.abs(cross) < 1e-12 * r * r[nxt]) & (dot < 0))
+        if len(on_edge):  # on edge i -> i+1: linear interpolation
+            i = int(on_edge[0])
+            j = int(nxt[i])
+            nu = r[i] / (r[i] + r[j])
+            W[k, i], W[k, j] = 1.0 - nu, nu
+            continue
+        t = np.tan(alpha / 2)
+        w = (np.roll(t, 1) + t) / r
+        W[k] = w / w.sum()
+    return W
+
+
+def sag_forces(X: np.ndarray, V: np.ndarray, robot_rows: np.ndarray, particle_rows: np.ndarray,
+               W: np.ndarray, sheet: Sheet, n_rows: int) -> np.ndarray:
+    """Pull of each particle toward its sag anchor W @ P (complex, one per body row).
+
+    Gravity in the top view: a hanging sheet's projection stays between its grasp points
+    instead of drifting away when its springs are slack. No reaction on the robots (it
+    goes out of plane, into the grasp); grasped particles have a zero pull by construction.
+    """
+    A = W @ X[robot_rows]
+    Va = W @ V[robot_rows]
+    f = sheet.sag_stiffness * (A - X[particle_rows]) + sheet.sag_damping * (Va - V[particle_rows])
+    out = np.zeros(n_rows, np.complex128)
+    out[particle_rows] = f
+    out[robot_rows] = 0.0
+    return out
+
+
+def spring_tension(L: np.ndarray, Ldot: np.ndarray, L_rest: np.ndarray, L_slack: np.ndarray,
+                   k_tension: float, k_compression: float, damping: float) -> np.ndarray:
+    """Force along each spring, positive in tension (see the module docstring)."""
+    stretch, squeeze = L - L_rest, L - L_slack
+    taut, pushed = stretch > 0.0, squeeze < 0.0
+    # A slack spring transmits nothing, damping included: a hanging sheet does not drag.
+    c = damping * (taut + pushed * (k_compression / k_tension))
+    return (k_tension * np.maximum(stretch, 0.0) + k_compression * np.minimum(squeeze, 0.0)
+            + c * Ldot)
+
+
+def spring_forces(X: np.ndarray, V: np.ndarray, a: np.ndarray, b: np.ndarray, m: SheetModel,
+                  sheet: Sheet, n_rows: int) -> np.ndarray:
+    """Net spring force on each of n_rows bodies, complex fx + i fy.
+
+    X, V: complex positions and velocities of the bodies; spring s joins bodies a[s], b[s].
+    Complex numbers because fancy-indexing a 1-D complex array is ~6x faster than rows of
+    an n x 2 array, and this runs every substep.
+    """
+    d = X[b] - X[a]
+    L = np.abs(d)
+    n = d / np.maximum(L, 1e-12)
+    Ldot = (np.conj(n) * (V[b] - V[a])).real
+    f = spring_tension(L, Ldot, m.L_rest, m.L_slack, sheet.k_tension, sheet.k_compression,
+                       sheet.damping) * n  # on end a, toward b when taut
+    fx, fy = f.real, f.imag
+    return (np.bincount(a, fx, n_rows) - np.bincount(b, fx, n_rows)
+            + 1j * (np.bincount(a, fy, n_rows) - np.bincount(b, fy, n_rows)))
+
+
+def strains(X: np.ndarray, m: SheetModel) -> np.ndarray:
+    """(L - L_rest) / L_rest per spring, positive in tension. X: K complex positions."""
+    return (np.abs(X[m.edges[:, 1]] - X[m.edges[:, 0]]) - m.L_rest) / m.L_rest
+
+
+def segment_point_distance(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Distance from each segment A[s]-B[s] to each point C[o], all complex: S x M."""
+    AB = (B - A)[:, None]
+    AC = C[None, :] - A[:, None]
+    tau = np.clip((AC * np.conj(AB)).real / np.maximum(np.abs(AB) ** 2, 1e-24), 0.0, 1.0)
+    return np.abs(AC - tau * AB)
+
+
+def points_in_triangles(A: np.ndarray, B: np.ndarray, Cv: np.ndarray,
+                        P: np.ndarray) -> np.ndarray:
+    """Whether each point P[o] lies in each triangle (A, B, Cv)[t], all complex: T x M.
+
+    Either orientation counts (a folded sheet flips its triangles); degenerate ones hold nothing.
+    """
+    def cross(u, v):
+        return (np.conj(u) * v).imag
+
+    P = P[None, :]
+    c1 = cross((B - A)[:, None], P - A[:, None])
+    c2 = cross((Cv - B)[:, None], P - B[:, None])
+    c3 = cross((A - Cv)[:, None], P - Cv[:, None])
+    return ((c1 > 0) & (c2 > 0) & (c3 > 0)) | ((c1 < 0) & (c2 < 0) & (c3 < 0))
+
+
+@dataclass(frozen=True)
+class SheetHits:
+    """Sheet-obstacle intersections, each a boolean matrix against the M obstacles."""
+
+    particle: np.ndarray  # K x M: particle centre closer than r_o + particle_radius
+    segment: np.ndarray  # S x M: spring segment closer than r_o to the centre
+    cell: np.ndarray  # T x M: obstacle centre inside a sheet triangle (the footprint)
+
+    @property
+    def obstacles(self) -> np.ndarray:
+        """M: obstacle touches the sheet by any of the three tests."""
+        return self.particle.any(axis=0) | self.segment.any(axis=0) | self.cell.any(axis=0)
+
+
+def sheet_obstacle_hits(X: np.ndarray, m: SheetModel, C: np.ndarray, R: np.ndarray,
+                        particle_radius: float) -> SheetHits:
+    """Intersections of the sheet (K complex particle positions X) with obstacle circles.
+
+    C: M complex centres, R: their radii. Springs do not collide in the physics, so a thin
+    obstacle can slip between particles: the segment test catches it on a spring, the cell
+    test while it sits inside the sheet's footprint between springs.
+    """
+    dist = np.abs(X[:, None] - C[None, :])
+    hits = SheetHits(particle=dist < R + particle_radius,
+                     segment=np.zeros((len(m.edges), len(C)), dtype=bool),
+                     cell=np.zeros((len(m.cells), len(C)), dtype=bool))
+    A, B = X[m.edges[:, 0]], X[m.edges[:, 1]]
+    # Any point of a spring or of a triangle (its sides are springs) lies within the longest
+    # spring of a particle: obstacles farther than that cannot hit, skip them.
+    near = np.flatnonzero(dist.min(axis=0) < R + np.abs(B - A).max())
+    if len(near):
+        hits.segment[:, near] = segment_point_distance(A, B, C[near]) < R[near]
+        t = m.cells
+        hits.cell[:, near] = points_in_triangles(X[t[:, 0]], X[t[:, 1]], X[t[:, 2]], C[near])
+    return hits
+
+
+def stability_number(m: SheetModel, sheet: Sheet, h: float) -> float:
+    """Symplectic-Euler stability of the taut sheet at substep h: stable while < 4.
+
+    For x'' = -w^2 x - g x' the substep is stable iff w^2 h^2 + 2 g h < 4. Linearised at rest,
+    stiffness and damping share one matrix G (sum of n n^T per spring), so with lam = the
+    largest eigenvalue of G / m: w^2 = k lam, g = c lam, and the number is lam h (k h + 2 c).
+    Taking every particle at the particle mass (robots are heavier) makes it an upper bound for
+    the sheet at rest; a strongly deformed sheet can differ (tests drive it hard to check).
+    """
+    a, b = m.edges[:, 0], m.edges[:, 1]
+    n = m.X0[b] - m.X0[a]  # directions only: the same for the taut (scaled) sheet
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    nn = n[:, :, None] * n[:, None, :]  # S x 2 x 2
+    rows, cols, vals = [], [], []
+    for p, q, sign in ((a, a, 1.0), (b, b, 1.0), (a, b, -1.0), (b, a, -1.0)):
+        for r in range(2):
+            for c in range(2):
+                rows.append(2 * p + r)
+                cols.append(2 * q + c)
+                vals.append(sign * nn[:, r, c])
+    G = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(2 * m.n_particles, 2 * m.n_particles)).tocsr()
+    v0 = np.ones(G.shape[0])  # ARPACK starts from a random vector otherwise
+    lam = float(eigsh(G, k=1, which="LA", v0=v0, return_eigenvectors=False)[0])
+    lam /= sheet.particle_mass
+    return lam * h * (sheet.k_tension * h + 2.0 * sheet.damping)

@@ -1,0 +1,29 @@
+"""The short table `flexform up` prints from a run's summary.json."""
+
+from __future__ import annotations
+
+
+def summary_table(s: dict) -> str:
+    def f(x, p=3):
+        return "-" if x is None else f"{x:.{p}f}"
+
+    md, st, ctl = s["min_dist"], s["stack"], s["controller"]
+    fin = s.get("final") or {}
+    rows = [
+        ("run", f"{s['scenario']}  mode={s['mode']}  form={s['form']}  backend={s['backend']}  seed={s['seed']}"),
+        ("reached", f"{s['reached']}  t_reached={f(s['t_reached'], 2)} s  t_end={f(s['t_end'], 2)} s"
+                    + ("  INTERRUPTED" if s.get("interrupted") else "")
+                    + (f"  FAILED: {s['failed_service']}" if s.get("failed_service") else "")),
+        ("final", f"gamma={fin.get('gamma', float('nan')):.2e}  |e_g|={fin.get('e_g', float('nan')):.3f} m"),
+        ("min dist [m]", f"agent-agent {f(md['agent_agent'])}  agent-obst {f(md['agent_obstacle'])}  "
+                         f"virtual-obst {f(md['virtual_obstacle'])}  polygon-obst {f(md['polygon_obstacle'])}"),
+        ("violations", "  ".join(f"{k}={n}" for k, n in s["violations"].items())),
+        ("contacts", "  ".join(f"{k}={n}" for k, n in s["contacts"].items()) + f"  max_strain={s['max_strain']:.3f}"),
+        ("controller", f"ticks={ctl['ticks']}  tick p50={f(ctl['tick_ms']['p50'])} ms  "
+                       f"infeasible={ctl['infeasible']}  fallbacks={ctl['fallbacks']}"),
+        ("stack", f"wall={st['wall_s']:.1f} s  realtime_factor={f(st['realtime_factor'], 2)}  "
+                  f"restarts={st['restarts']}  rejected={st['rejected']}  "
+                  f"state->cmd p50={f(st['state_to_cmd_ms']['p50'])} ms p99={f(st['state_to_cmd_ms']['p99'])} ms"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
