@@ -24,6 +24,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	@$(BIN)/flexform bench controller --json docs/bench-controller.json
+	@$(BIN)/flexform bench stack --json docs/bench-stack.json
 
 lint: $(STAMP)
 	@$(BIN)/ruff check .

@@ -20,13 +20,29 @@ Samples are copied out of Zenoh's thread into per-subscription inboxes and only
 decoded in ``poll``/``recv`` on the node's thread. A payload that fails decode is
 counted in ``bus.rejected[key]`` and logged (rate-limited), never raised.
 
-Receive filter (the seam for the seeded fault layer): every decoded message goes
-through ``filter(key, msg, now) -> [(deliver_at, msg), ...]``; an empty list drops
-it, ``deliver_at > now`` holds it until ``bus.now() >= deliver_at``. ``now`` is the
-tick set by ``bus.set_clock(tick)`` (lockstep: call it once per tick) or, if it was
-never called, ``time.monotonic()`` seconds (realtime). ``bus.last_tick[key]`` is
-the newest tick that crossed Zenoh on a key, delivered or not, so lockstep
-bookkeeping never waits for a withheld message.
+Receive filter and fault layer: every decoded message goes through
+``filter(key, msg, now) -> [(deliver_at, msg), ...]``; an empty list drops it,
+``deliver_at > now`` holds it until ``bus.now() >= deliver_at``. The default filter
+is the seeded fault layer (common.faults): at construction the bus reads
+FLEXFORM_FAULTS (a faults TOML), FLEXFORM_SEED and FLEXFORM_MODE (lockstep|realtime),
+and live policy changes arrive on admin/faults (FaultPolicyMsg, applied on the node
+thread in poll, never in Zenoh's callback). ``bus.fault_counts`` counts dropped and
+delayed messages per key (relative to flexform/<ns>/). ``set_receive_filter(fn)``
+replaces the layer (tests); ``Bus(..., fault_layer=False)`` has none (observers).
+
+Clock: ``now`` is the tick in lockstep, ``time.monotonic()`` seconds in realtime.
+Lockstep nodes call ``bus.set_clock(tick)``; in FLEXFORM_MODE=lockstep the clock also
+advances by itself to the newest tick that crossed Zenoh on any key, so a held
+message is released on time even when every message it would wait for is faulted.
+``bus.last_tick[key]`` is the newest tick that crossed Zenoh on a key, delivered or
+not, so lockstep bookkeeping never waits for a withheld message; ``recv`` returns
+early (maybe empty) when a message arrived but was withheld, so a loop re-checks it.
+
+Validation (every subscriber): decode (common.messages) plus plausible ticks: a tick
+older than the newest already seen on that key, or more than MAX_TICKS_AHEAD past
+the newest tick this bus has seen anywhere (or its clock), is rejected; ``target``
+and ``admin/faults`` carry operator ticks and are exempt. Rejections are counted in
+``bus.rejected[key]`` and logged with the key and reason, never raised.
 """
 
 from __future__ import annotations
@@ -48,8 +64,10 @@ from typing import NamedTuple
 import msgspec
 import zenoh
 
-from common.messages import Message, MessageError, decode, encode, type_for_key
-from common.topics import Topics, parse_key, validate_service
+from common.config import ConfigError
+from common.faults import FaultLayer, check_key, load_faults, make_policy
+from common.messages import FaultPolicyMsg, Message, MessageError, decode, encode, type_for_key
+from common.topics import Kind, Topics, parse_key, validate_service
 
 log = logging.getLogger("flexform.bus")
 
@@ -57,7 +75,15 @@ PROFILE_DIR = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
 ENV_CONNECT = "FLEXFORM_ZENOH_CONNECT"
 ENV_LISTEN = "FLEXFORM_ZENOH_LISTEN"
 ENV_PROFILE = "FLEXFORM_ZENOH_PROFILE"
+ENV_FAULTS = "FLEXFORM_FAULTS"  # path of a faults TOML (common.faults.load_faults)
+ENV_SEED = "FLEXFORM_SEED"
+ENV_MODE = "FLEXFORM_MODE"  # lockstep | realtime
+ENV_RUN_DIR = "FLEXFORM_RUN_DIR"  # the layer writes <run>/faults/<service>.json there
+MODES = ("lockstep", "realtime")
 REJECT_LOG_PERIOD = 1.0  # s between "rejected" log lines per key (the counter is exact)
+MAX_TICKS_AHEAD = 1000  # a tick this far past the newest one seen is implausible
+REANCHOR_S = 2.0  # after this long without any message the newest tick is forgotten
+OPERATOR_KINDS = (Kind.TARGET, Kind.FAULTS)  # ticks set by people, not the world's clock
 
 ReceiveFilter = Callable[[str, Message, float], Iterable[tuple[float, Message]]]
 
@@ -143,14 +169,16 @@ class Subscription:
         self._latest: dict[str, bytes] = {}  # latest_only: newest payload per key
         self._held: list[tuple[float, int, str, Message]] = []  # heap of withheld messages
         self._order = itertools.count()
-        self._key_info: dict[str, tuple[type[Message] | None, int | None]] = {}
+        self._key_info: dict[str, tuple[type[Message] | None, int | None, Kind]] = {}
         self._sub = bus.session.declare_subscriber(key_expr, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Zenoh's thread: copy the bytes out and wake the node loop; no decoding, no Zenoh calls.
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        key, data = str(sample.key_expr), sample.payload.to_bytes()
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.push(str(sample.key_expr), sample.payload.to_bytes())
+
+    def push(self, key: str, data: bytes) -> None:
+        """Queue a raw payload as if it had just crossed Zenoh on key (thread safe)."""
         with self._lock:
             self._bus._count(self._bus._received, key)
             if self.latest_only:
@@ -162,21 +190,31 @@ class Subscription:
                 self._fifo.append((key, data))
         self._bus._wake.set()
 
+    def _take(self) -> list[tuple[str, bytes]]:
+        with self._lock:
+            raw = list(self._fifo) if not self.latest_only else list(self._latest.items())
+            self._fifo.clear()
+            self._latest.clear()
+        return raw
+
     def _decode(self, key: str, data: bytes) -> Message | None:
+        """Decode and validate one payload; None (counted, logged) if it is rejected."""
         try:
-            if key not in self._key_info:  # (type, robot index) from the key, parsed once per key
+            if key not in self._key_info:  # (type, robot index, kind) from the key, once per key
                 try:
-                    robot = parse_key(key).robot
+                    parsed = parse_key(key)
                 except ValueError as e:
                     raise MessageError(str(e)) from None
                 cls = self.msg_type or type_for_key(key)
-                self._key_info[key] = (cls, robot)
-            cls, robot = self._key_info[key]
+                self._key_info[key] = (cls, parsed.robot, parsed.kind)
+            cls, robot, kind = self._key_info[key]
             if cls is None:
                 raise MessageError("no message type is carried on this key")
             msg = decode(cls, data, n_robots=self.n_robots)
             if robot is not None and getattr(msg, "robot", robot) != robot:
                 raise MessageError(f"robot {msg.robot} sent on robot {robot}'s key")
+            if kind not in OPERATOR_KINDS:
+                self._bus._check_tick(key, msg.tick)
             return msg
         except MessageError as e:
             self._bus._reject(key, e.reason)
@@ -184,25 +222,27 @@ class Subscription:
 
     def poll(self) -> list[Delivery]:
         """Everything deliverable now, oldest first; never blocks."""
-        self._bus.announce()
-        with self._lock:
-            raw = list(self._fifo) if not self.latest_only else list(self._latest.items())
-            self._fifo.clear()
-            self._latest.clear()
-        bus, now = self._bus, self._bus.now()
-        out: list[Delivery] = []
-        fresh: list[Delivery] = []
-        for key, data in raw:
+        bus = self._bus
+        bus.announce()
+        bus._poll_admin()
+        decoded = []
+        for key, data in self._take():
             msg = self._decode(key, data)
             if msg is None:
                 continue
-            if msg.tick > bus.last_tick.get(key, -1):
-                bus.last_tick[key] = msg.tick
+            bus._arrived(key, msg.tick, self._key_info[key][2] not in OPERATOR_KINDS)
+            decoded.append((key, msg))
+        now = bus.now()
+        fresh: list[Delivery] = []
+        for key, msg in decoded:
             for at, m in bus._filter(key, msg, now):
                 if at <= now:
                     fresh.append(Delivery(key, m))
-                else:
+                elif len(self._held) < self._capacity:
                     heapq.heappush(self._held, (at, next(self._order), key, m))
+                else:
+                    bus._count(bus._overflowed, key)
+        out: list[Delivery] = []
         while self._held and self._held[0][0] <= now:  # held ones are older: release first
             _, _, key, m = heapq.heappop(self._held)
             out.append(Delivery(key, m))
@@ -271,15 +311,32 @@ class Bus:
     """The process's Zenoh session for one service in one namespace."""
 
     def __init__(self, service: str, ns: str, *, profile: str | os.PathLike | None = None,
-                 connect: Iterable[str] | None = None, listen: Iterable[str] | None = None):
+                 connect: Iterable[str] | None = None, listen: Iterable[str] | None = None,
+                 mode: str | None = None, fault_layer: bool = True):
+        """mode: lockstep|realtime (default FLEXFORM_MODE; unset = the clock decides, see now()).
+        fault_layer=False: no faults at all, no admin/faults subscription (observers)."""
         self.service = validate_service(service)
         self.topics = Topics(ns)
         self.ns = ns
+        self.mode = mode or os.environ.get(ENV_MODE) or None
+        if self.mode is not None and self.mode not in MODES:
+            raise ValueError(f"{ENV_MODE}/mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        self.faults: FaultLayer | None = None
+        if fault_layer:
+            path = os.environ.get(ENV_FAULTS)
+            seed = os.environ.get(ENV_SEED, "0")
+            if not seed.lstrip("-").isdigit():
+                raise ValueError(f"{ENV_SEED} must be an integer, got {seed!r}")
+            self.faults = FaultLayer(load_faults(path) if path else (), int(seed))
+        self._newest: int | None = None  # newest valid tick on any clocked key
+        self._newest_at = 0.0
+        self._arrival = False  # a message arrived (delivered or withheld) since the last check
+        self._admin: Subscription | None = None
         self._received: dict[str, int] = {}  # written on Zenoh's thread: read via the property
         self._overflowed: dict[str, int] = {}
         self.rejected: dict[str, int] = {}  # failed decode/validation, per key (node thread)
         self.last_tick: dict[str, int] = {}  # newest valid tick per key, delivered or not
-        self._filter: ReceiveFilter = deliver_now
+        self._filter: ReceiveFilter = self._fault_filter if self.faults else deliver_now
         self._clock: float | None = None
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -300,6 +357,9 @@ class Bus:
                 conf.insert_json5(f"{name}/endpoints", msgspec.json.encode(eps).decode())
         self.session = zenoh.open(conf)
         _close_at_exit(self)
+        if self.faults is not None:  # internal: its messages change the policy, never reach the loop
+            self._admin = Subscription(self, self.topics.faults(), FaultPolicyMsg, False, None, 1000)
+            self._write_policy()
         log.info("service=%s event=bus_open ns=%s zid=%s connect=%s listen=%s", service, ns,
                  self.session.zid(), _endpoints(connect, ENV_CONNECT), _endpoints(listen, ENV_LISTEN))
 
@@ -339,24 +399,117 @@ class Bus:
 
     # -- receiving ------------------------------------------------------------------------
     def set_receive_filter(self, fn: ReceiveFilter | None) -> None:
-        self._filter = fn or deliver_now
+        """Replace the fault layer with fn; None restores it (or deliver-now without one)."""
+        self._filter = fn or (self._fault_filter if self.faults else deliver_now)
 
     def set_clock(self, now: float) -> None:
         """Lockstep: the current tick; held messages are released against it."""
         self._clock = now
 
+    def _lockstep(self) -> bool:
+        return self.mode == "lockstep" or (self.mode is None and self._clock is not None)
+
     def now(self) -> float:
+        """Lockstep: max(set_clock tick, newest tick seen); realtime: monotonic seconds."""
+        if self.mode == "lockstep":
+            clock = -1 if self._clock is None else self._clock
+            return max(clock, -1 if self._newest is None else self._newest)
         return time.monotonic() if self._clock is None else self._clock
 
+    def _check_tick(self, key: str, tick: int) -> None:
+        """MessageError unless tick is plausible on key (see the module docstring)."""
+        last = self.last_tick.get(key)
+        if last is not None and tick < last:
+            raise MessageError(f"old tick {tick} < newest {last} on this key")
+        ref = self._clock if (self._clock is not None and self.mode != "realtime") else None
+        if self._newest is not None and time.monotonic() - self._newest_at < REANCHOR_S:
+            ref = self._newest if ref is None else max(ref, self._newest)
+        if ref is not None and tick > ref + MAX_TICKS_AHEAD:
+            raise MessageError(f"tick {tick} implausibly far ahead of {int(ref)}")
+
+    def _arrived(self, key: str, tick: int, clocked: bool) -> None:
+        if tick > self.last_tick.get(key, -1):
+            self.last_tick[key] = tick
+        if clocked and (self._newest is None or tick >= self._newest):
+            self._newest = tick
+            self._newest_at = time.monotonic()
+        self._arrival = True
+
+    def _fault_filter(self, key: str, msg: Message, now: float) -> list[tuple[float, Message]]:
+        rel = key[len(self.topics.prefix) + 1:]
+        return self.faults.decide(rel, msg, now, self._lockstep())
+
+    # -- the fault layer ------------------------------------------------------------------
+    @property
+    def fault_counts(self) -> dict[str, dict[str, int]]:
+        """{key under flexform/<ns>/: {"dropped": n, "delayed": n}} (a snapshot)."""
+        if self.faults is None:
+            return {}
+        return {k: dict(v) for k, v in self.faults.counts.items()}
+
+    def apply_fault_policy(self, msg: FaultPolicyMsg) -> None:
+        """Apply one admin/faults message; ConfigError if its key or parameters are bad."""
+        if self.faults is None:
+            return
+        source = f"admin/faults seq {msg.seq}"
+        if msg.op == "set":
+            pol = make_policy(msg.key_expr, msg.params, source)
+            self.faults.set(pol)
+            log.info("service=%s event=faults_set policy=%r", self.service, pol.describe())
+        else:
+            expr = check_key(msg.key_expr, source, "key_expr")
+            if msg.params:
+                raise ConfigError(source, "params", "clear takes no parameters")
+            n = self.faults.clear(expr)
+            log.info("service=%s event=faults_clear key=%s removed=%d", self.service, expr, n)
+        self._write_policy()
+
+    def _poll_admin(self) -> None:
+        if self._admin is None:
+            return
+        for key, data in self._admin._take():
+            msg = self._admin._decode(key, data)
+            if msg is None:
+                continue
+            try:
+                self.apply_fault_policy(msg)
+            except ConfigError as e:
+                self._reject(key, f"{e.field}: {e.problem}")
+
+    def _write_policy(self) -> None:
+        """<run>/faults/<service>.json: what `flexform faults show` reads."""
+        run = os.environ.get(ENV_RUN_DIR)
+        if not run or self.faults is None:
+            return
+        path = Path(run) / "faults" / f"{self.service}.json"
+        data = {"service": self.service, "mode": self.mode, "seed": self.faults.seed,
+                "policies": self.faults.snapshot(), "updated_ns": time.time_ns()}
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(msgspec.json.encode(data).decode())
+            tmp.replace(path)
+        except OSError as e:  # reporting only: never stop a node over it
+            log.warning("service=%s event=faults_file_failed error=%s", self.service, e)
+
     def poll(self) -> list[Delivery]:
+        """Everything deliverable now from every subscription, oldest tick first.
+
+        Sorted across subscriptions, so a message released by the fault layer in the same
+        poll that brought a newer tick (lockstep clock) is handled before that newer one.
+        """
         self.announce()
-        return [d for sub in self._subs for d in sub.poll()]
+        self._poll_admin()
+        out = [d for sub in self._subs for d in sub.poll()]
+        out.sort(key=lambda d: d.msg.tick)  # stable: arrival order within a tick
+        return out
 
     def recv(self, timeout: float | None = None) -> list[Delivery]:
         """Deliveries from every subscription; waits up to timeout s for at least one.
 
-        Returns early, possibly empty, when stopping or when a watched liveliness token came
-        or went (so a lockstep loop re-checks who it is waiting for).
+        Returns early, possibly empty, when stopping, when a watched liveliness token came
+        or went (so a lockstep loop re-checks who it is waiting for), or, in lockstep, when a
+        message arrived but the fault layer withheld it (last_tick changed).
         """
         return self._wait(self.poll, timeout)
 
@@ -367,16 +520,19 @@ class Bus:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             self._wake.clear()  # before polling, so a sample arriving meanwhile re-sets it
+            self._arrival = False
             out = poll()
             if out or (stoppable and self._stop.is_set()):
                 return out or []
+            if self._arrival and self._lockstep():  # withheld or dropped: last_tick changed
+                return []
             if presence and self._presence.is_set():  # let the loop re-check who is alive
                 self._presence.clear()
                 return []
             wait = None if deadline is None else deadline - time.monotonic()
             if wait is not None and wait <= 0:
                 return []
-            if self._clock is None:  # realtime: wake when a held message falls due
+            if not self._lockstep():  # realtime: wake when a held message falls due
                 due = [t for s in self._subs if (t := s.next_release()) is not None]
                 if due:
                     until = max(0.0, min(due) - time.monotonic())
@@ -436,7 +592,7 @@ class Bus:
                 return
             self._closed = True
         self.request_stop()
-        for obj in [*self._subs, *self._watches, *self._pubs, self._token]:
+        for obj in [*self._subs, self._admin, *self._watches, *self._pubs, self._token]:
             try:
                 if obj is not None:
                     obj.undeclare()

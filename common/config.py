@@ -90,7 +90,7 @@ class Sheet:
     # Rest size factor: springs are at rest when a grasp pair is d_max apart (taut only then).
     taut_at: str = "d_max"  # "d_max" | "start"
     k_tension: float = 200.0  # spring stiffness in tension [N/m]
-    k_compression: float = 0.2  # weak in compression: a real sheet folds instead
+    k_compression: float = 0.02  # weak in compression: a real sheet folds instead
     damping: float = 0.5  # with the light particles, inside the explicit-spring stability limit
     particle_mass: float = 0.003  # 0.23 kg for 9x9: a slack sheet barely loads the robots
     particle_radius: float = 0.02

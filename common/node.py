@@ -34,6 +34,8 @@ def node_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--ns", default="default", help="stack namespace (keys under flexform/<ns>/)")
     p.add_argument("--seed", type=int, help="seed (default: the scenario's)")
     p.add_argument("--realtime", action="store_true", help="wall-clock mode (default lockstep)")
+    p.add_argument("--ready-timeout", type=float, default=60.0,
+                   help="lockstep: wall seconds to wait for the other participants before tick 0")
     p.add_argument("--deadline", type=float, default=2.0,
                    help="lockstep: wall seconds to wait for a live participant before treating it as absent")
     return p
@@ -74,7 +76,44 @@ class StatsFile:
         if self.path is None or (not force and now - self.last < self.period):
             return
         self.last = now
+        data = {**data, "cpu_s": round(time.process_time(), 3), "pid": os.getpid()}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".tmp")
         tmp.write_text(json.dumps(data))
         tmp.replace(self.path)
+
+
+def fault_counts(bus) -> dict:
+    """The bus's fault-layer counters per key ({} before the layer exists or when idle)."""
+    return dict(getattr(bus, "fault_counts", None) or {})
+
+
+class Hops:
+    """One-way latencies per hop (receive wall time - the message's stamp_ns), in ms.
+
+    Every process stamps with the same wall clock on one machine, so these are true
+    one-way delays there; across machines they include the clock offset.
+    """
+
+    def __init__(self, keep: int = 20000):
+        from collections import deque
+
+        self.keep = keep
+        self.samples: dict[str, Any] = {}
+        self._deque = deque
+
+    def add(self, hop: str, stamp_ns: int) -> None:
+        q = self.samples.get(hop)
+        if q is None:
+            q = self.samples[hop] = self._deque(maxlen=self.keep)
+        q.append((time.time_ns() - stamp_ns) / 1e6)
+
+    def summary(self) -> dict[str, dict]:
+        import numpy as np
+
+        out = {}
+        for hop, q in self.samples.items():
+            a = np.fromiter(q, float)
+            out[hop] = {"p50": round(float(np.percentile(a, 50)), 4), "p99": round(float(np.percentile(a, 99)), 4),
+                        "n": len(a)}
+        return out

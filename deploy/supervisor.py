@@ -66,7 +66,7 @@ class Child:
 class Supervisor:
     def __init__(self, stack: Stack, scenario: Scenario, scenario_path: str, run_dir: Path, *,
                  ns: str, realtime: bool = False, seed: int | None = None, quiet: bool = False,
-                 extra_args: dict[str, list[str]] | None = None):
+                 extra_args: dict[str, list[str]] | None = None, faults: Path | None = None):
         self.stack, self.sc, self.run_dir = stack, scenario, run_dir
         self.ns, self.realtime, self.quiet = ns, realtime, quiet
         self.seed = scenario.seed if seed is None else seed
@@ -91,7 +91,11 @@ class Supervisor:
                 self.children.append(Child(spec, name, argv, run_dir / "logs" / f"{name}.log"))
         self.env = {**os.environ, "FLEXFORM_ZENOH_CONNECT": f"tcp/127.0.0.1:{self.port}",
                     "FLEXFORM_ZENOH_PROFILE": stack.zenoh_profile, "FLEXFORM_RUN_DIR": str(run_dir),
-                    "PYTHONUNBUFFERED": "1"}
+                    "FLEXFORM_SEED": str(self.seed), "FLEXFORM_MODE": "realtime" if realtime else "lockstep",
+                    "FLEXFORM_STACK_FILE": str(Path(stack.source).resolve()), "PYTHONUNBUFFERED": "1"}
+        self.env.pop("FLEXFORM_FAULTS", None)  # only --faults decides, never a stray environment
+        if faults is not None:
+            self.env["FLEXFORM_FAULTS"] = str(Path(faults).resolve())
         self.interrupted = False
         self.failed: str | None = None
 
@@ -102,7 +106,7 @@ class Supervisor:
 
     def run(self) -> int:
         from common.bus import Bus
-        from common.messages import Cmd, ControllerStatus, Event, State, Truth
+        from common.messages import ControllerStatus, Event, Truth
 
         prev = signal.signal(signal.SIGINT, self._on_sigint)
         signal.signal(signal.SIGTERM, self._on_sigint)
@@ -115,8 +119,6 @@ class Supervisor:
                 bus.subscribe(T.truth(), Truth, n_robots=self.sc.n)
                 bus.subscribe(T.status(), ControllerStatus)
                 bus.subscribe(T.events(), Event)
-                bus.subscribe(T.state(), State, n_robots=self.sc.n)
-                bus.subscribe(T.cmd(), Cmd, n_robots=self.sc.n)
                 alive = bus.watch_alive("*")
                 bus.announce()
                 self.say(f"event=start pid={os.getpid()} port={self.port} ns={self.ns} "
@@ -262,7 +264,6 @@ class Books:
         self.infeasible = 0
         self.fallbacks = 0
         self.end_tick: int | None = None  # tick at which the run was over (from message content)
-        self.streams: dict[str, list[tuple]] = {"state": [], "cmd": []}
         self.final_P: list | None = None
 
     @property
@@ -272,13 +273,8 @@ class Books:
         return min(v) if v else float("nan")
 
     def take(self, m) -> None:
-        from common.messages import Cmd, ControllerStatus, Event, State, Truth
+        from common.messages import ControllerStatus, Event, Truth
 
-        if isinstance(m, State | Cmd):
-            # what the robots reported and were told, without the wall-clock stamp
-            data = (m.tick, m.robot, *m.p, *m.v) if isinstance(m, State) else (m.tick, m.robot, *m.u)
-            self.streams["state" if isinstance(m, State) else "cmd"].append(data)
-            return
         if self.end_tick is not None and m.tick > self.end_tick:
             return
         if isinstance(m, Truth) and m.tick > self.last_tick:
@@ -320,17 +316,20 @@ class Books:
     def over(self) -> bool:
         return self.end_tick is not None
 
-    def digests(self) -> dict[str, str]:
-        """sha256 of the state and command streams up to the end tick, in (tick, robot) order."""
+    def digests(self, stats: dict[str, dict]) -> dict[str, str]:
+        """sha256 over the drivers' per-tick digests of what each robot reported (state) and
+        was told (cmd), up to the end tick: equal digests = identical streams."""
         import hashlib
 
+        end = self.end_tick if self.end_tick is not None else self.last_tick
         out = {}
-        for name, rows in self.streams.items():
+        for stream in ("state", "cmd"):
             h = hashlib.sha256()
-            end = self.end_tick if self.end_tick is not None else self.last_tick
-            for row in sorted(set(r for r in rows if r[0] <= end)):
-                h.update(repr(row).encode())
-            out[name] = h.hexdigest()
+            for name in sorted(k for k in stats if k.startswith("driver-")):
+                rows = stats[name].get("digest", {}).get(stream, {})
+                upto = [t for t in rows if int(t) <= end]
+                h.update(f"{name}:{rows[max(upto, key=int)] if upto else ''};".encode())
+            out[stream] = h.hexdigest()
         return out
 
     def summary(self, sup: Supervisor) -> dict:
@@ -374,8 +373,10 @@ class Books:
                                     "p99": round(float(max(lat_p99)), 4) if lat_p99 else None},
                 "deadline_misses": world.get("late_ticks", 0),
                 "absent_robot_ticks": world.get("absent_robot_ticks", 0),
-                "digests": self.digests(),
+                "hops_ms": combine_hops(stats),
+                "digests": self.digests(stats),
             },
+            "faults": sum_faults(stats),
         }
 
 
@@ -384,6 +385,29 @@ def _arg(sup: Supervisor, service: str, flag: str, default: str) -> str:
         if c.spec.name == service and flag in c.argv:
             return c.argv[c.argv.index(flag) + 1]
     return default
+
+
+def combine_hops(stats: dict[str, dict]) -> dict:
+    """One-way latency per hop over all receivers: the median of their p50s, the worst p99."""
+    by_hop: dict[str, list[dict]] = {}
+    for node in stats.values():
+        for hop, v in (node.get("hops_ms") or {}).items():
+            by_hop.setdefault(hop, []).append(v)
+    return {hop: {"p50": round(float(np.median([v["p50"] for v in vs])), 4),
+                  "p99": round(max(v["p99"] for v in vs), 4), "n": sum(v["n"] for v in vs)}
+            for hop, vs in sorted(by_hop.items())}
+
+
+def sum_faults(stats: dict[str, dict]) -> dict:
+    """Messages the fault layer dropped or delayed, per key and in total, over all nodes."""
+    per_key: dict[str, dict[str, int]] = {}
+    for node in stats.values():
+        for key, c in (node.get("faults") or {}).items():
+            slot = per_key.setdefault(key, {"dropped": 0, "delayed": 0})
+            for k in slot:
+                slot[k] += int(c.get(k, 0))
+    return {"dropped": sum(v["dropped"] for v in per_key.values()),
+            "delayed": sum(v["delayed"] for v in per_key.values()), "per_key": per_key}
 
 
 def read_stats(run_dir: Path) -> dict[str, dict]:

@@ -81,6 +81,57 @@ def _row(r: dict) -> str:
             f"p99={r['tick_ms_p99']:.3f} ms  (QP p50={r['qp_ms_p50']:.3f} ms)")
 
 
+def run_stack(scenario: str, *extra: str) -> dict:
+    """One `flexform up` in a fresh run folder; returns its summary."""
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="flexform-bench-") as tmp:
+        out = Path(tmp) / "run"
+        subprocess.run([sys.executable, "-m", "tools.cli", "up", scenario, "--out", str(out), "--quiet", *extra],
+                       check=False, capture_output=True, timeout=900)
+        return json.loads((out / "summary.json").read_text())
+
+
+def stack_records(quick: bool = False) -> list[dict]:
+    """Lockstep real-time factor and per-hop latency; realtime state->command latency."""
+    scenario = "paper-s1"
+    if quick:
+        import tempfile
+
+        text = (Path(__file__).resolve().parent.parent / "deploy/scenarios/paper-s1.toml").read_text()
+        scenario = str(Path(tempfile.mkdtemp(prefix="flexform-bench-")) / "paper-s1-short.toml")
+        Path(scenario).write_text(text.replace("t_max = 45.0", "t_max = 3.0"))
+    records = []
+    variants = [("lockstep", ())]
+    for name, extra in variants:
+        s = run_stack(scenario, *extra)
+        st = s["stack"]
+        records.append({"name": f"paper-s1/{name}", "mode": "lockstep", "n_robots": s["n_robots"],
+                        "lockstep_rtf": st["realtime_factor"], "wall_s": st["wall_s"], "t_end": s["t_end"],
+                        "reached": s["reached"], "hops_ms": st.get("hops_ms"),
+                        "state_to_cmd_ms_p50": st["state_to_cmd_ms"]["p50"],
+                        "state_to_cmd_ms_p99": st["state_to_cmd_ms"]["p99"]})
+        print(_stack_row(records[-1]), flush=True)
+    s = run_stack(scenario, "--realtime")
+    st = s["stack"]
+    records.append({"name": "paper-s1/realtime", "mode": "realtime", "n_robots": s["n_robots"],
+                    "lockstep_rtf": None, "realtime_factor": st["realtime_factor"], "reached": s["reached"],
+                    "state_to_cmd_ms_p50": st["state_to_cmd_ms"]["p50"],
+                    "state_to_cmd_ms_p99": st["state_to_cmd_ms"]["p99"],
+                    "deadline_misses": st["deadline_misses"], "hops_ms": st.get("hops_ms")})
+    print(_stack_row(records[-1]), flush=True)
+    return records
+
+
+def _stack_row(r: dict) -> str:
+    hops = "  ".join(f"{h} {v['p50']:.2f}/{v['p99']:.2f}" for h, v in (r.get("hops_ms") or {}).items())
+    rtf = r.get("lockstep_rtf") or r.get("realtime_factor")
+    return (f"{r['name']:<28} rtf={rtf}  state->cmd p50={r['state_to_cmd_ms_p50']} ms "
+            f"p99={r['state_to_cmd_ms_p99']} ms  hops p50/p99 ms: {hops}")
+
+
 def machine() -> dict:
     import os
 
@@ -91,6 +142,8 @@ def machine() -> dict:
 def main(args) -> int:
     if args.what == "controller":
         records = controller_records(quick=args.quick)
+    elif args.what == "stack":
+        records = stack_records(quick=args.quick)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(2)
     if args.json:

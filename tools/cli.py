@@ -71,8 +71,14 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError(str(out), "--out", "run folder exists and is not empty (nothing is overwritten)")
     ns = args.ns or f"run-{secrets.token_hex(3)}"
     extra = {"controller": ["--backend", args.backend]} if args.backend else {}
+    faults = None
+    if args.faults:
+        faults = Path(args.faults)
+        if not faults.is_file():
+            raise ConfigError(str(faults), "--faults", "no such faults file")
+        _check_faults_file(faults)
     sup = Supervisor(stack, sc, scenario_path, out, ns=ns, realtime=args.realtime, seed=args.seed,
-                     quiet=args.quiet, extra_args=extra)
+                     quiet=args.quiet, extra_args=extra, faults=faults)
     code = sup.run()
     s = json.loads((out / "summary.json").read_text())
     from tools.stack_report import summary_table
@@ -80,6 +86,15 @@ def cmd_up(args: argparse.Namespace) -> int:
     print(summary_table(s))
     print(f"run folder: {out}  (summary.json, logs/)")
     return code
+
+
+def _check_faults_file(path: Path) -> None:
+    """Validate a faults file before any process starts (ConfigError names file and field)."""
+    try:
+        from common.faults import load_faults
+    except ImportError:  # the fault layer is not installed in this build
+        return
+    load_faults(path)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -116,11 +131,12 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--out", metavar="DIR", help="run folder (default runs/<scenario>-<timestamp>/)")
     u.add_argument("--stack", default="default", help="stack for a bare scenario (default: default)")
     u.add_argument("--backend", choices=("cvxpy", "daqp"), help="override the controller's QP backend")
+    u.add_argument("--faults", metavar="FILE", help="fault policy (TOML) applied on every node's receive side")
     u.add_argument("--quiet", action="store_true", help="no live status line")
     u.set_defaults(func=cmd_up)
 
     b = sub.add_parser("bench", help="benchmarks, printed and written as JSON")
-    b.add_argument("what", choices=("controller",), help="which benchmark")
+    b.add_argument("what", choices=("controller", "stack"), help="which benchmark")
     b.add_argument("--json", metavar="FILE", help="also write the records as JSON")
     b.add_argument("--quick", action="store_true", help="fewer ticks (a smoke run, not for docs)")
     b.set_defaults(func=cmd_bench)

@@ -20,7 +20,7 @@ import numpy as np
 from common.braking import brake
 from common.bus import Bus
 from common.messages import Cmd, ControllerStatus, State, Target, Tracks
-from common.node import StatsFile, load_or_exit, node_parser, setup_logging
+from common.node import Hops, StatsFile, fault_counts, load_or_exit, node_parser, setup_logging
 from services.controller.cbf_rows import Obstacles
 from services.controller.core import Controller
 
@@ -29,26 +29,47 @@ BIG_H = 1e9  # stands for +inf in status messages (JSON has no inf)
 
 
 def predict_state(p, v, u_last, ticks: int, hold: int, alpha: float, dt: float):
-    """Double integrator forward `ticks` periods: u_last for `hold` of them, then braking."""
+    """A stale state moved forward `ticks` periods with the double-integrator model (DESIGN §5).
+
+    u_last is either the (2,) command held for the first `hold` periods, or an (m, 2)
+    array of the command of each stale period, oldest first (row k for period k, used
+    while k < min(m, hold)); past those, and on a non-finite row, the robot brakes at
+    alpha as its driver's watchdog would. Zero-order hold: p += v dt + u dt^2 / 2.
+    """
     p, v = np.array(p, float), np.array(v, float)
+    u_in = np.asarray(u_last, float)
+    per_tick = u_in.ndim == 2
+    used = min(hold, len(u_in)) if per_tick else hold
     for k in range(min(ticks, 10_000)):
-        u = u_last if k < hold else brake(v, alpha, dt)
+        u = (u_in[k] if per_tick else u_in) if k < used else None
+        if u is None or not np.all(np.isfinite(u)):
+            u = brake(v, alpha, dt)
         p, v = p + v * dt + 0.5 * u * dt * dt, v + u * dt
     return p, v
 
 
 def obstacles_from_tracks(msg: Tracks | None, extra_s: float) -> Obstacles:
-    """Tracks extrapolated `extra_s` seconds, radii inflated by 3 sigma + the distance moved unseen."""
+    """Tracks as the controller should see them `extra_s` seconds after the message's tick.
+
+    Centres: extrapolated at the tracked velocity (exact for constant velocity).
+    Radii are inflated by 3 sigma of that extrapolation (position and velocity
+    covariance) plus the distance the obstacle could have moved unseen, |v| times
+    the time since its last detection (the track's age + extra_s): that covers an
+    obstacle that stopped, or turned by up to 60 degrees, while nobody saw it.
+    Capped at 2 m so a long-dead tracker cannot make the world unpassable.
+    """
     if msg is None or not msg.tracks:
         return Obstacles.empty()
+    extra_s = max(float(extra_s), 0.0)
     p = np.array([tr.p for tr in msg.tracks], float).T
     v = np.array([tr.v for tr in msg.tracks], float).T
     r = np.array([tr.r for tr in msg.tracks], float)
+    age = np.array([tr.age for tr in msg.tracks], float)
     cov = np.array([tr.cov for tr in msg.tracks], float).reshape(-1, 4, 4)
     sigma_p = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[:, :2, :2])[:, -1], 0.0))
     sigma_v = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[:, 2:, 2:])[:, -1], 0.0))
-    # the extrapolation p + v extra_s covers the expected motion; 3 sigma covers the rest
-    inflate = 3.0 * (sigma_p + sigma_v * extra_s)
+    unseen = age + extra_s
+    inflate = 3.0 * (sigma_p + sigma_v * extra_s) + np.hypot(v[0], v[1]) * unseen
     return Obstacles(p + v * extra_s, v, r, np.minimum(inflate, 2.0))
 
 
@@ -66,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     wait_s = 0.3 * dt if args.realtime else args.deadline
     stats = StatsFile(SERVICE)
     tick_ms: list[float] = []
+    hops = Hops()
     with Bus(SERVICE, args.ns) as bus:
         bus.install_signal_handlers()
         T = bus.topics
@@ -77,6 +99,13 @@ def main(argv: list[str] | None = None) -> int:
         drivers = bus.watch_alive("driver-*")
         tracker = bus.watch_alive("tracker")
         bus.announce()
+        if not args.realtime:  # lockstep: know who takes part before tick 0
+            # (short: at a fresh start they are all up already; after a restart, a dead one must
+            # not hold the controller back)
+            if not (drivers.wait_for([f"driver-{i}" for i in range(n)], args.deadline)
+                    and tracker.wait_for(["tracker"], args.deadline)):
+                log.warning("event=participants_missing drivers=%s tracker=%s", sorted(drivers.alive),
+                            sorted(tracker.alive))
         log.info("event=start pid=%d mode=%s backend=%s form=%s", os.getpid(), mode, args.backend, ctrl.form)
         states: dict[int, State] = {}
         tracks: Tracks | None = None
@@ -86,11 +115,15 @@ def main(argv: list[str] | None = None) -> int:
         while not bus.stopping:
             for _, m in bus.recv(timeout=0.05 if K <= done_tick else min(wait_s, 0.01)):
                 if isinstance(m, State):
+                    hops.add("driver->controller", m.stamp_ns)
                     if m.robot not in states or m.tick > states[m.robot].tick:
                         states[m.robot] = m
                     if m.tick > K:
                         K, first_seen = m.tick, time.monotonic()
+                        if not args.realtime:
+                            bus.set_clock(K)  # lockstep: the fault layer's delays count in ticks
                 elif isinstance(m, Tracks):
+                    hops.add("tracker->controller", m.stamp_ns)
                     if tracks is None or m.tick >= tracks.tick:
                         tracks = m
                 elif isinstance(m, Target):
@@ -103,6 +136,10 @@ def main(argv: list[str] | None = None) -> int:
             complete &= ("tracker" not in tracker.alive) or bus.last_tick.get(T.tracks(), -1) >= K
             if not complete and time.monotonic() - first_seen < wait_s:
                 continue
+            if not complete and not args.realtime:
+                log.warning("event=incomplete_tick tick=%d states=%s tracks=%s live=%s", K,
+                            {i: s.tick for i, s in states.items()}, None if tracks is None else tracks.tick,
+                            sorted(live))
             t0 = time.perf_counter()
             P, Pdot = np.zeros((2, n)), np.zeros((2, n))
             for i, s in states.items():
@@ -126,15 +163,15 @@ def main(argv: list[str] | None = None) -> int:
                 qp_ms=d.solve_ms, tick_ms=ms, slack=d.slack, fallback=d.fallback, infeasible=d.infeasible,
                 active=[list(a) for a in d.active[:64]], reached=d.reached, mode=mode))
             done_tick = K
-            stats.write(_stats(ctrl, bus, tick_ms))
-        stats.write(_stats(ctrl, bus, tick_ms), force=True)
+            stats.write(_stats(ctrl, bus, tick_ms, hops))
+        stats.write(_stats(ctrl, bus, tick_ms, hops), force=True)
         log.info("event=stop ticks=%d infeasible=%d fallbacks=%d", ctrl.stats["ticks"],
                  ctrl.stats["infeasible"], ctrl.stats["fallbacks"])
     return 0
 
 
-def _stats(ctrl: Controller, bus: Bus, tick_ms: list[float]) -> dict:
+def _stats(ctrl: Controller, bus: Bus, tick_ms: list[float], hops) -> dict:
     a = np.asarray(tick_ms[-50000:]) if tick_ms else np.zeros(1)
-    return {"service": SERVICE, **ctrl.stats, "rejected": dict(bus.rejected),
+    return {"service": SERVICE, **ctrl.stats, "rejected": dict(bus.rejected), "faults": fault_counts(bus),
             "tick_ms": {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-                        "max": float(a.max())}}
+                        "max": float(a.max())}, "hops_ms": hops.summary()}

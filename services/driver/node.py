@@ -9,14 +9,16 @@ Realtime: state on every odom, actuation on every odom and every command.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import time
+from collections import deque
 
 import numpy as np
 
 from common.bus import Bus
 from common.messages import Actuation, Cmd, Odom, State
-from common.node import StatsFile, load_or_exit, node_parser, setup_logging
+from common.node import Hops, StatsFile, fault_counts, load_or_exit, node_parser, setup_logging
 from services.driver.core import DriverCore
 
 
@@ -41,7 +43,16 @@ def main(argv: list[str] | None = None) -> int:
     core = DriverCore(i, float(sc.alpha[i]), sc.dt, args.cmd_timeout, realtime=args.realtime)
     stats = StatsFile(service)
     latency_ms: list[float] = []
+    hops = Hops()
     sent_at: dict[int, float] = {}  # tick -> wall time state(tick) was published
+    # Running digests of what this robot reported and was told, checkpointed per tick, so
+    # the supervisor can compare runs up to their common end tick (lockstep determinism).
+    chains = {"state": hashlib.sha256(), "cmd": hashlib.sha256()}
+    checkpoints = {k: deque(maxlen=3000) for k in chains}
+
+    def digest(stream: str, tick: int, data: tuple) -> None:
+        chains[stream].update(repr(data).encode())
+        checkpoints[stream].append((tick, chains[stream].hexdigest()))
     with Bus(service, args.ns) as bus:
         bus.install_signal_handlers()
         T = bus.topics
@@ -56,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
         def take_cmds(deliveries) -> None:
             now = time.monotonic()
             for _, m in deliveries:
+                hops.add("controller->driver", m.stamp_ns)
+                digest("cmd", m.tick, (m.tick, *m.u))
                 ok, reason = core.on_cmd(m.tick, m.seq, m.u, now=now if args.realtime else None)
                 if m.tick in sent_at:
                     latency_ms.append((now - sent_at.pop(m.tick)) * 1e3)
@@ -67,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
             pub_act.put(Actuation(tick=tick, t=t, robot=i, u=u.tolist(), braking=braking))
 
         last = None
+        seen_controller = False
         while not bus.stopping:
             for _, m in bus.recv(timeout=0.2):
                 if isinstance(m, Cmd):
@@ -74,23 +88,34 @@ def main(argv: list[str] | None = None) -> int:
                     if args.realtime and last is not None:
                         actuate(last.tick, last.t)  # act on a new command at once
                     continue
+                hops.add("world->driver", m.stamp_ns)
                 if core.on_odom(m.tick, m.t, m.p, m.v) is None:
                     continue
                 last = m
+                if not args.realtime:
+                    bus.set_clock(m.tick)  # lockstep: the fault layer's delays count in ticks
                 pub_state.put(State(tick=m.tick, t=m.t, robot=i, p=m.p, v=m.v))
+                digest("state", m.tick, (m.tick, *m.p, *m.v))
                 sent_at[m.tick] = time.monotonic()
                 if len(sent_at) > 1000:
                     sent_at.pop(min(sent_at))
                 if not args.realtime:
+                    if not seen_controller:
+                        # At the start the controller's token may not have reached us yet: a
+                        # lockstep run must not begin with this robot acting without commands.
+                        seen_controller = ctrl.wait_for(["controller"], args.deadline)
                     deadline = time.monotonic() + args.deadline
                     while (not bus.stopping and bus.last_tick.get(T.cmd(i), -1) < m.tick
                            and "controller" in ctrl.alive and time.monotonic() < deadline):
                         take_cmds(cmd_sub.recv(timeout=0.05))
                     take_cmds(cmd_sub.poll())
+                    if bus.last_tick.get(T.cmd(i), -1) < m.tick:
+                        log.warning("event=no_cmd tick=%d controller_alive=%s", m.tick, "controller" in ctrl.alive)
                 actuate(m.tick, m.t)
-            stats.write({"service": service, **core.stats(), "rejected": dict(bus.rejected),
-                         "state_to_cmd_ms": percentiles(latency_ms[-20000:])})
-        stats.write({"service": service, **core.stats(), "rejected": dict(bus.rejected),
-                     "state_to_cmd_ms": percentiles(latency_ms[-20000:])}, force=True)
+            stats.write({"service": service, **core.stats(), "rejected": dict(bus.rejected), "faults": fault_counts(bus),
+                         "state_to_cmd_ms": percentiles(latency_ms[-20000:]), "hops_ms": hops.summary()})
+        stats.write({"service": service, **core.stats(), "rejected": dict(bus.rejected), "faults": fault_counts(bus),
+                     "state_to_cmd_ms": percentiles(latency_ms[-20000:]), "hops_ms": hops.summary(),
+                     "digest": {k: dict(v) for k, v in checkpoints.items()}}, force=True)
         log.info("event=stop %s", " ".join(f"{k}={v}" for k, v in core.stats().items()))
     return 0

@@ -10,7 +10,7 @@ import os
 
 from common.bus import Bus
 from common.messages import Detections, Track, Tracks
-from common.node import StatsFile, load_or_exit, node_parser, setup_logging
+from common.node import Hops, StatsFile, fault_counts, load_or_exit, node_parser, setup_logging
 from services.tracker.core import TrackerCore
 
 SERVICE = "tracker"
@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     core = TrackerCore(sc.dt, sigma_meas=max(sc.sensors.detection_sigma, 1e-3), drop_after=args.drop_after,
                        r_default=max((o.radius for o in sc.obstacles), default=0.5))
     stats = StatsFile(SERVICE)
+    hops = Hops()
     with Bus(SERVICE, args.ns) as bus:
         bus.install_signal_handlers()
         bus.subscribe(bus.topics.detections(), Detections)
@@ -34,14 +35,17 @@ def main(argv: list[str] | None = None) -> int:
         log.info("event=start pid=%d mode=%s", os.getpid(), "realtime" if args.realtime else "lockstep")
         while not bus.stopping:
             for _, m in bus.recv(timeout=0.2):
+                hops.add("world->tracker", m.stamp_ns)
+                if not args.realtime:
+                    bus.set_clock(m.tick)  # lockstep: the fault layer's delays count in ticks
                 tracks = core.update(m.t, [(d.id, d.p, d.r) for d in m.obstacles])
                 pub.put(Tracks(tick=m.tick, t=m.t, tracks=[
                     Track(id=tr.id, p=tr.p.tolist(), v=tr.v.tolist(), r=tr.r, cov=tr.cov.ravel().tolist(),
                           age=tr.age) for tr in tracks]))
-            stats.write({"service": SERVICE, "rejected": dict(bus.rejected),
+            stats.write({"service": SERVICE, "rejected": dict(bus.rejected), "faults": fault_counts(bus),
                          "detections_rejected": dict(core.rejected), "resets": core.resets, "dropped": core.dropped})
-        stats.write({"service": SERVICE, "rejected": dict(bus.rejected),
+        stats.write({"service": SERVICE, "rejected": dict(bus.rejected), "faults": fault_counts(bus),
                      "detections_rejected": dict(core.rejected), "resets": core.resets,
-                     "dropped": core.dropped}, force=True)
+                     "dropped": core.dropped, "hops_ms": hops.summary()}, force=True)
         log.info("event=stop resets=%d dropped=%d", core.resets, core.dropped)
     return 0

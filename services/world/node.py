@@ -16,7 +16,7 @@ import numpy as np
 
 from common.bus import Bus
 from common.messages import Actuation, Clock, Detection, Detections, Event, Odom, Sheet, Truth
-from common.node import StatsFile, load_or_exit, node_parser, setup_logging
+from common.node import Hops, StatsFile, fault_counts, load_or_exit, node_parser, setup_logging
 from services.world.core import World
 
 SERVICE = "world"
@@ -40,7 +40,6 @@ def truth_msg(world: World, tr) -> Truth:
 def main(argv: list[str] | None = None) -> int:
     p = node_parser(SERVICE)
     p.add_argument("--wait-for", default="", help="comma-separated services to wait for before tick 0")
-    p.add_argument("--ready-timeout", type=float, default=60.0)
     args = p.parse_args(argv)
     log = setup_logging(SERVICE)
     sc = load_or_exit(args, SERVICE)
@@ -64,18 +63,24 @@ def main(argv: list[str] | None = None) -> int:
         wanted = [s for s in args.wait_for.split(",") if s]
         if wanted:
             everyone = bus.watch_alive("*")
-            if not everyone.wait_for(wanted, args.ready_timeout):
+            drivers = [w for w in wanted if w.startswith("driver-")]
+            if not (everyone.wait_for(wanted, args.ready_timeout)
+                    and alive.wait_for(drivers, args.ready_timeout)):
                 log.error("event=not_ready missing=%s", sorted(set(wanted) - everyone.alive))
                 return 3
         U = np.zeros((2, n))
         got_tick = np.full(n, -1)  # tick of the newest actuation per robot
         got_at = np.zeros(n)  # wall time it arrived (realtime staleness)
         absent_ticks = 0
+        late_ticks = 0  # realtime: ticks that started more than half a period late
         t_wall0 = time.monotonic()
         tr = world.truth()
 
+        hops = Hops()
+
         def take(deliveries):
             for _, m in deliveries:
+                hops.add("driver->world", m.stamp_ns)
                 if m.tick >= got_tick[m.robot]:
                     got_tick[m.robot], U[:, m.robot], got_at[m.robot] = m.tick, m.u, time.monotonic()
 
@@ -87,12 +92,15 @@ def main(argv: list[str] | None = None) -> int:
                 while not bus.stopping:
                     bus.recv(timeout=0.2)
                 break
+            if not args.realtime:
+                bus.set_clock(k)  # lockstep: the fault layer's delays count in ticks
             P, Pdot = world.odom()
-            pub_clock.put(Clock(tick=k, t=t, dt=dt))
-            for i in range(n):
-                pub_odom[i].put(Odom(tick=k, t=t, robot=i, p=P[:, i].tolist(), v=Pdot[:, i].tolist()))
+            # the tick's critical path first (tracker, drivers), bookkeeping after
             pub_det.put(Detections(tick=k, t=t, obstacles=[Detection(id=j, p=q.tolist(), r=r)
                                                              for j, q, r in world.detections()]))
+            for i in range(n):
+                pub_odom[i].put(Odom(tick=k, t=t, robot=i, p=P[:, i].tolist(), v=Pdot[:, i].tolist()))
+            pub_clock.put(Clock(tick=k, t=t, dt=dt))
             pub_truth.put(truth_msg(world, tr))
             if k % sc.sheet.publish_every == 0:
                 X, strain = world.sheet_state()
@@ -102,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
             if tr.contact:
                 pub_event.put(Event(tick=k, t=t, kind="contact", detail=str(tr.counts)))
             if args.realtime:
+                late_ticks += int(time.monotonic() - (t_wall0 + k * dt) > 0.5 * dt)
                 deadline = t_wall0 + (k + 1) * dt
                 while not bus.stopping and (left := deadline - time.monotonic()) > 0:
                     take(act_sub.recv(timeout=left))
@@ -117,12 +126,16 @@ def main(argv: list[str] | None = None) -> int:
                         break
                     take(act_sub.recv(timeout=min(0.05, max(deadline - time.monotonic(), 0.0))))
                 present = got_tick >= k
+                if not present.all():  # a lockstep run is no longer reproducible from its seed
+                    log.warning("event=robots_absent tick=%d robots=%s live=%s", k,
+                                np.flatnonzero(~present).tolist(), np.flatnonzero(live).tolist())
             absent_ticks += int(np.sum(~present))
             tr = world.step(U.copy(), present)
             stats.write({"service": SERVICE, "tick": world.tick, "t": world.t,
-                         "absent_robot_ticks": absent_ticks, "rejected": dict(bus.rejected),
-                         "wall_s": time.monotonic() - t_wall0})
+                         "absent_robot_ticks": absent_ticks, "rejected": dict(bus.rejected), "faults": fault_counts(bus),
+                         "wall_s": time.monotonic() - t_wall0, "late_ticks": late_ticks})
         stats.write({"service": SERVICE, "tick": world.tick, "t": world.t, "absent_robot_ticks": absent_ticks,
-                     "rejected": dict(bus.rejected), "wall_s": time.monotonic() - t_wall0}, force=True)
+                     "rejected": dict(bus.rejected), "faults": fault_counts(bus), "wall_s": time.monotonic() - t_wall0,
+                     "late_ticks": late_ticks, "hops_ms": hops.summary()}, force=True)
         log.info("event=stop tick=%d t=%.3f absent_robot_ticks=%d", world.tick, world.t, absent_ticks)
     return 0

@@ -102,10 +102,12 @@ def build_sheet(start: np.ndarray, sheet: Sheet, d_max: float) -> SheetModel:
         raise ValueError("sheet has a zero-length spring (robots share a grid node?)")
     scale = 1.0
     if sheet.taut_at == "d_max":
-        d_far = np.linalg.norm(P[:, None] - P[None], axis=2).max()
-        # Uniform scale: springs on the line of the farthest grasp pair reach rest length when
-        # those robots are d_max apart. Never below 1: the start is never pre-stretched.
-        scale = max(d_max / d_far, 1.0)
+        D = np.linalg.norm(P[:, None] - P[None], axis=2)
+        d_near = D[np.triu_indices(len(P), 1)].min()
+        # Uniform scale: springs on the line of the CLOSEST grasp pair reach rest length when
+        # those robots are d_max apart, so no pair's straight chain is taut before d_max (a
+        # target shape may spread any two robots up to d_max). Never below 1.
+        scale = max(d_max / d_near, 1.0)
     return SheetModel(X0=X0, edges=edges, cells=grid_cells(nx, ny), grasp=grasp,
                       L_rest=scale * L_slack, L_slack=L_slack, scale=scale, W_sag=sag_weights(X0, P))
 

@@ -80,14 +80,17 @@ def test_paper_start_formations_are_slack():
         assert np.abs(strain).max() < 1e-12
 
 
-def test_rest_size_is_taut_at_d_max_between_the_farthest_pair():
+def test_rest_size_is_taut_at_d_max_between_the_closest_pair():
     m = build_sheet(S1.start, S1.sheet, S1.cbf.d_max)
     nx, ny = S1.sheet.grid
     assert nx == ny == 9
-    diagonal = {(k, k + nx + 1) for k in range(0, nx * ny - 1, nx + 1)}  # robot 0 -> robot 2
-    on_line = [s for s, e in enumerate(map(tuple, m.edges)) if e in diagonal]
+    bottom = {(k, k + 1) for k in range(nx - 1)}  # robot 0 -> robot 1, 2 m apart at the start
+    on_line = [s for s, e in enumerate(map(tuple, m.edges)) if e in bottom]
     assert len(on_line) == nx - 1
     assert m.L_rest[on_line].sum() == pytest.approx(S1.cbf.d_max)
+    # paper-s2: robots 2 and 3 start 1 m apart, and the pentagon spreads them to 1.76 m
+    m2 = build_sheet(S2.start, S2.sheet, S2.cbf.d_max)
+    assert m2.scale == pytest.approx(S2.cbf.d_max / 1.0)
 
 
 def test_rest_length_rule_decides_when_strain_appears():
@@ -102,9 +105,15 @@ def test_rest_length_rule_decides_when_strain_appears():
 def test_pulled_past_the_rest_size_shows_strain():
     w = World(S1)
     U = S1.alpha * np.sign(outward(S1))  # full actuation, each axis outward
-    truths = run(w, U, 400)
-    # the taut sheet snaps the robots back and they pull again: look at every tick past d_max
-    past = [tr for tr in truths if tr.d_max_pair > S1.cbf.d_max + 0.05]
+    side = []  # robots 0-1: the closest start pair, whose chain is taut at d_max
+    truths = []
+    for _ in range(600):
+        truths.append(w.step(U))
+        P, _ = w.odom()
+        side.append(np.hypot(*(P[:, 0] - P[:, 1])))
+    side = np.array(side)
+    # the taut sheet snaps the robots back and they pull again: look at every tick past rest
+    past = [tr for tr, d in zip(truths, side, strict=True) if d > S1.cbf.d_max + 0.05]
     assert len(past) > 20
     assert all(tr.overstretched and tr.max_strain > 0.01 for tr in past)
     assert all(tr.max_strain == 0.0 for tr in truths if tr.d_max_pair < 0.8 * S1.cbf.d_max)

@@ -1,0 +1,119 @@
+"""The stack through `flexform up`: separate processes over real Zenoh, lockstep and realtime."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from common.bus import Bus
+from common.formation import target_configuration
+from common.messages import Target
+
+from .stack_util import Up, alive, run_up, scenario_variant
+
+pytestmark = pytest.mark.timeout(400)
+
+
+def safe(s: dict) -> bool:
+    return not any(s["violations"].values()) and not any(s["contacts"].values())
+
+
+def test_paper_s1_through_the_stack(tmp_path):
+    rc, s, up = run_up("paper-s1", out=tmp_path / "run", ns="t-s1")
+    assert s["mode"] == "lockstep" and s["reached"] and safe(s), s
+    assert rc == 0
+    # world, 4 drivers, tracker, controller: separate OS processes, each logging its PID
+    services = ["world", "driver-0", "driver-1", "driver-2", "driver-3", "tracker", "controller"]
+    pids = {name: int(re.search(r"event=start pid=(\d+)", up.log(name)).group(1)) for name in services}
+    assert len(set(pids.values())) == len(services)
+    assert set(s["stack"]["services"]) == set(services)
+    assert s["stack"]["restarts"] == 0 and s["stack"]["rejected"] == 0
+
+
+def test_paper_s2_through_the_stack(tmp_path):
+    """Physics, actuation noise, two moving obstacles seen only through the tracker."""
+    rc, s, _ = run_up("paper-s2", out=tmp_path / "run", ns="t-s2")
+    assert s["reached"] and safe(s), s
+    assert rc == 0
+
+
+def test_lockstep_is_deterministic(tmp_path):
+    sc1 = scenario_variant(tmp_path, "paper-s1", t_max=2.0)
+    _, a, _ = run_up(str(sc1), out=tmp_path / "a", ns="t-det-a")
+    _, b, _ = run_up(str(sc1), out=tmp_path / "b", ns="t-det-b")
+    assert a["t_end"] == b["t_end"] == pytest.approx(2.0)
+    assert a["stack"]["digests"] == b["stack"]["digests"]
+    sc2 = scenario_variant(tmp_path, "paper-s2", t_max=1.5)
+    _, c, _ = run_up(str(sc2), "--seed", "7", out=tmp_path / "c", ns="t-det-c")
+    _, d, _ = run_up(str(sc2), "--seed", "7", out=tmp_path / "d", ns="t-det-d")
+    _, e, _ = run_up(str(sc2), "--seed", "8", out=tmp_path / "e", ns="t-det-e")
+    assert c["stack"]["digests"] == d["stack"]["digests"]
+    assert c["stack"]["digests"]["state"] != e["stack"]["digests"]["state"]  # the noise differs
+
+
+def test_realtime_keeps_wall_clock_pace(tmp_path):
+    rc, s, _ = run_up("paper-s1", "--realtime", out=tmp_path / "run", ns="t-rt")
+    assert s["mode"] == "realtime" and s["reached"] and safe(s), s
+    assert 0.95 <= s["stack"]["realtime_factor"] <= 1.05
+    assert s["stack"]["state_to_cmd_ms"]["p50"] is not None
+    assert "deadline_misses" in s["stack"]
+
+
+def test_kill_a_driver_mid_run(tmp_path):
+    up = Up("paper-s1", out=tmp_path / "run", ns="t-kill")
+    try:
+        up.wait_log(r"event=ready service=controller", 60)
+        time.sleep(3.0)
+        victim = up.pid("driver-2")
+        os.kill(victim, signal.SIGKILL)
+        up.wait_log(r"event=restart service=driver-2 pid=(\d+)", 30)
+        rc, s = up.wait(300)
+    finally:
+        up.close()
+    assert s["stack"]["services"]["driver-2"]["restarts"] == 1
+    assert not any(s["contacts"].values()) and s["reached"], s
+    assert s["stack"]["absent_robot_ticks"] > 0  # robot 2 braked on its own while its driver was gone
+
+
+def test_ctrl_c_stops_every_child(tmp_path):
+    up = Up("paper-s1", out=tmp_path / "run", ns="t-int")
+    try:
+        up.wait_log(r"event=ready service=controller", 60)
+        time.sleep(1.0)
+        pids = up.child_pids()
+        assert len(pids) == 7
+        t0 = time.monotonic()
+        up.proc.send_signal(signal.SIGINT)
+        rc, s = up.wait(30)
+        while any(alive(p) for p in pids) and time.monotonic() - t0 < 15:
+            time.sleep(0.05)
+        assert not any(alive(p) for p in pids)
+        assert time.monotonic() - t0 < 15
+    finally:
+        up.close()
+    assert s["interrupted"] is True and rc != 0
+
+
+def test_live_target_change(tmp_path):
+    sc = scenario_variant(tmp_path, "paper-s1", t_max=45.0)
+    up = Up(str(sc), out=tmp_path / "run", ns="t-target")
+    new_P_d = np.array([[-6.0, -3.0, -3.0, -6.0], [4.0, 4.0, 6.0, 6.0]])  # 3 x 2 at (-4.5, 5), clear of obstacles
+    try:
+        port = up.port()
+        up.wait_log(r"event=ready service=controller", 60)
+        with Bus("operator", "t-target", connect=[f"tcp/127.0.0.1:{port}"]) as bus:
+            pub = bus.publisher(bus.topics.target(), Target)
+            time.sleep(0.5)  # let the publisher's declaration reach the controller
+            pub.put(Target(tick=0, t=0.0, P_d=new_P_d.T.tolist(), s_d=1.0, theta_d=0.0))
+            up.wait_log(r"event=target", 20, name="controller")
+        rc, s = up.wait(300)
+    finally:
+        up.close()
+    assert s["reached"], s
+    P = np.array(s["final"]["P"]).T
+    assert np.allclose(P, target_configuration(new_P_d, 1.0, 0.0), atol=0.1)
