@@ -454,6 +454,7 @@ class ProcessSpec:
     backoff_s: float = 0.5  # first restart delay, doubling per restart
     backoff_cap_s: float = 8.0
     required: bool = False  # the run cannot go on without it (the world: it is the clock)
+    wait: bool = True  # the world waits for its token before tick 0 (false: an observer, e.g. a monitor)
 
 
 @dataclass(frozen=True)
@@ -535,8 +536,10 @@ def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
             max_restarts=pr.num("max_restarts", 3, lo=0, integer=True),
             backoff_s=pr.num("backoff_s", 0.5, lo=0.0),
             backoff_cap_s=pr.num("backoff_cap_s", 8.0, lo=0.0),
-            required=pr.boolean("required", False)))
+            required=pr.boolean("required", False), wait=pr.boolean("wait", True)))
         pr.check_unknown()
     r.check_unknown()
+    if not any(sp.name == "world" for sp in specs):
+        raise r.fail("process", "expected a [[process]] named \"world\" (the plant and the clock)")
     return Stack(name=name, source=source, scenario=sc, processes=tuple(specs), zenoh_profile=profile,
                  readiness_timeout=ready, hold_reached_s=hold)

@@ -66,11 +66,13 @@ class Child:
 class Supervisor:
     def __init__(self, stack: Stack, scenario: Scenario, scenario_path: str, run_dir: Path, *,
                  ns: str, realtime: bool = False, seed: int | None = None, quiet: bool = False,
-                 extra_args: dict[str, list[str]] | None = None, faults: Path | None = None):
+                 extra_args: dict[str, list[str]] | None = None, faults: Path | None = None,
+                 only: set[str] | None = None, port: int | None = None, host: str = "127.0.0.1"):
         self.stack, self.sc, self.run_dir = stack, scenario, run_dir
         self.ns, self.realtime, self.quiet = ns, realtime, quiet
         self.seed = scenario.seed if seed is None else seed
-        self.port = free_port()
+        self.port = port or free_port()
+        self.host = host
         (run_dir / "logs").mkdir(parents=True, exist_ok=True)
         self.log = open(run_dir / "logs" / "supervisor.log", "a", buffering=1)
         common = ["--scenario", scenario_path, "--ns", ns, "--seed", str(self.seed)]
@@ -78,18 +80,23 @@ class Supervisor:
             common.append("--realtime")
         self.children: list[Child] = []
         extra_args = extra_args or {}
+        def names(spec: ProcessSpec) -> list[str]:
+            return [f"{spec.name}-{i}" for i in range(scenario.n)] if spec.per_robot else [spec.name]
+
+        # The world waits for every participant before tick 0, also those started elsewhere
+        # (--only: a real driver or tracker brought up by hand must come up in time).
+        participants = [n for sp in stack.processes if sp.wait and sp.name != "world" for n in names(sp)]
         for spec in stack.processes:
-            names = [f"{spec.name}-{i}" for i in range(scenario.n)] if spec.per_robot else [spec.name]
-            for i, name in enumerate(names):
+            for i, name in enumerate(names(spec)):
+                if only is not None and spec.name not in only and name not in only:
+                    continue
                 argv = [sys.executable, "-m", spec.module, *common, *spec.args, *extra_args.get(spec.name, [])]
                 if spec.per_robot:
                     argv += ["--robot", str(i)]
                 if spec.name == "world":
-                    others = [c for s in stack.processes if s.name != "world"
-                              for c in ([f"{s.name}-{j}" for j in range(scenario.n)] if s.per_robot else [s.name])]
-                    argv += ["--wait-for", ",".join(others), "--ready-timeout", str(stack.readiness_timeout)]
+                    argv += ["--wait-for", ",".join(participants), "--ready-timeout", str(stack.readiness_timeout)]
                 self.children.append(Child(spec, name, argv, run_dir / "logs" / f"{name}.log"))
-        self.env = {**os.environ, "FLEXFORM_ZENOH_CONNECT": f"tcp/127.0.0.1:{self.port}",
+        self.env = {**os.environ, "FLEXFORM_ZENOH_CONNECT": f"tcp/{host}:{self.port}",
                     "FLEXFORM_ZENOH_PROFILE": stack.zenoh_profile, "FLEXFORM_RUN_DIR": str(run_dir),
                     "FLEXFORM_SEED": str(self.seed), "FLEXFORM_MODE": "realtime" if realtime else "lockstep",
                     "FLEXFORM_STACK_FILE": str(Path(stack.source).resolve()), "PYTHONUNBUFFERED": "1"}
@@ -114,7 +121,7 @@ class Supervisor:
         book = Books(self.sc, self.stack.hold_reached_s)
         try:
             with Bus("supervisor", self.ns, profile=self.stack.zenoh_profile,
-                     listen=[f"tcp/127.0.0.1:{self.port}"], connect=[]) as bus:
+                     listen=[f"tcp/{self.host}:{self.port}"], connect=[]) as bus:
                 T = bus.topics
                 bus.subscribe(T.truth(), Truth, n_robots=self.sc.n)
                 bus.subscribe(T.status(), ControllerStatus)
@@ -123,6 +130,11 @@ class Supervisor:
                 bus.announce()
                 self.say(f"event=start pid={os.getpid()} port={self.port} ns={self.ns} "
                          f"mode={'realtime' if self.realtime else 'lockstep'}")
+                # how other tools join this run: flexform monitor/faults --run DIR read it
+                (self.run_dir / "stack.json").write_text(json.dumps({
+                    "ns": self.ns, "connect": f"tcp/{self.host}:{self.port}", "port": self.port,
+                    "supervisor_pid": os.getpid(), "mode": "realtime" if self.realtime else "lockstep",
+                    "scenario": self.sc.name, "stack": self.stack.name}, indent=2) + "\n")
                 if not self._start_all(alive):
                     return self._finish(book, wall0, EXIT_SERVICE_FAILED)
                 last_line = 0.0

@@ -71,6 +71,24 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError(str(out), "--out", "run folder exists and is not empty (nothing is overwritten)")
     ns = args.ns or f"run-{secrets.token_hex(3)}"
     extra = {"controller": ["--backend", args.backend]} if args.backend else {}
+    from dataclasses import replace
+
+    from common.config import ProcessSpec
+
+    procs = list(stack.processes)
+    if args.no_record:
+        procs = [sp for sp in procs if sp.module != "services.recorder"]
+    if args.monitor and not any(sp.name == "monitor" for sp in procs):
+        procs.append(ProcessSpec(name="monitor", module="tools.monitor", args=("--spawn",), restart="never",
+                                 wait=False))
+    stack = replace(stack, processes=tuple(procs))
+    only = None
+    if args.only:
+        only = {x.strip() for x in args.only.split(",") if x.strip()}
+        known = {sp.name for sp in procs} | {f"{sp.name}-{i}" for sp in procs if sp.per_robot for i in range(sc.n)}
+        unknown = sorted(only - known)
+        if unknown:
+            raise ConfigError(stack.source, "--only", f"unknown service {unknown[0]!r}; expected one of {sorted(known)}")
     faults = None
     if args.faults:
         faults = Path(args.faults)
@@ -78,7 +96,8 @@ def cmd_up(args: argparse.Namespace) -> int:
             raise ConfigError(str(faults), "--faults", "no such faults file")
         _check_faults_file(faults)
     sup = Supervisor(stack, sc, scenario_path, out, ns=ns, realtime=args.realtime, seed=args.seed,
-                     quiet=args.quiet, extra_args=extra, faults=faults)
+                     quiet=args.quiet, extra_args=extra, faults=faults, only=only, port=args.port,
+                     host=args.host)
     code = sup.run()
     s = json.loads((out / "summary.json").read_text())
     from tools.stack_report import summary_table
@@ -132,6 +151,12 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--stack", default="default", help="stack for a bare scenario (default: default)")
     u.add_argument("--backend", choices=("cvxpy", "daqp"), help="override the controller's QP backend")
     u.add_argument("--faults", metavar="FILE", help="fault policy (TOML) applied on every node's receive side")
+    u.add_argument("--port", type=int, help="rendezvous port other tools connect to (default: a free one)")
+    u.add_argument("--host", default="127.0.0.1",
+                   help="address the rendezvous listens on (a LAN address for services on other hosts)")
+    u.add_argument("--no-record", action="store_true", help="do not run the MCAP recorder")
+    u.add_argument("--monitor", action="store_true", help="also run the Rerun monitor (flexform monitor --spawn)")
+    u.add_argument("--only", metavar="S,..", help="start only these services (others are brought up elsewhere)")
     u.add_argument("--quiet", action="store_true", help="no live status line")
     u.set_defaults(func=cmd_up)
 
@@ -140,7 +165,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", metavar="FILE", help="also write the records as JSON")
     b.add_argument("--quick", action="store_true", help="fewer ticks (a smoke run, not for docs)")
     b.set_defaults(func=cmd_bench)
+
+    import importlib
+
+    for name in TOOLS:
+        importlib.import_module(name).register(sub)
     return p
+
+
+TOOLS = ("tools.monitor",)  # modules with register(subparsers): their own subcommands
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,7 +25,6 @@ from services.controller.cbf_rows import Obstacles
 from services.controller.core import Controller
 
 SERVICE = "controller"
-BIG_H = 1e9  # stands for +inf in status messages (JSON has no inf)
 
 
 def predict_state(p, v, u_last, ticks: int, hold: int, alpha: float, dt: float):
@@ -159,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
             tick_ms.append(ms)
             pub_status.put(ControllerStatus(
                 tick=K, t=t, gamma=d.gamma, e_s=d.e_s, e_theta=d.e_theta, e_g=d.e_g.tolist(),
-                e_g_norm=d.e_g_norm, min_h={k: (v if math.isfinite(v) else BIG_H) for k, v in d.min_h.items()},
+                e_g_norm=d.e_g_norm, min_h={k: v for k, v in d.min_h.items() if math.isfinite(v)},  # no row: no key
                 qp_ms=d.solve_ms, tick_ms=ms, slack=d.slack, fallback=d.fallback, infeasible=d.infeasible,
                 active=[list(a) for a in d.active[:64]], reached=d.reached, mode=mode))
             done_tick = K
