@@ -107,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
                             sorted(tracker.alive))
         log.info("event=start pid=%d mode=%s backend=%s form=%s", os.getpid(), mode, args.backend, ctrl.form)
         states: dict[int, State] = {}
+        state_keys = [T.state(i) for i in range(n)]
+        driver_names = [f"driver-{i}" for i in range(n)]
         tracks: Tracks | None = None
         U_last = np.zeros((2, n))
         U_tick = np.full(n, -(10**9))
@@ -131,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
             if K <= done_tick or len(states) < n:
                 continue
             live = drivers.alive
-            complete = all(bus.last_tick.get(T.state(i), -1) >= K for i in range(n) if f"driver-{i}" in live)
+            complete = all(bus.last_tick.get(state_keys[i], -1) >= K for i in range(n) if driver_names[i] in live)
             complete &= ("tracker" not in tracker.alive) or bus.last_tick.get(T.tracks(), -1) >= K
             if not complete and time.monotonic() - first_seen < wait_s:
                 continue

@@ -68,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
                     and alive.wait_for(drivers, args.ready_timeout)):
                 log.error("event=not_ready missing=%s", sorted(set(wanted) - everyone.alive))
                 return 3
+        driver_names = [f"driver-{i}" for i in range(n)]
+        act_keys = [T.actuation(i) for i in range(n)]
         U = np.zeros((2, n))
         got_tick = np.full(n, -1)  # tick of the newest actuation per robot
         got_at = np.zeros(n)  # wall time it arrived (realtime staleness)
@@ -120,8 +122,9 @@ def main(argv: list[str] | None = None) -> int:
                 deadline = time.monotonic() + args.deadline
                 while not bus.stopping:
                     take(act_sub.poll())
-                    live = np.array([f"driver-{i}" in alive.alive for i in range(n)])
-                    arrived = np.array([bus.last_tick.get(T.actuation(i), -1) >= k for i in range(n)])
+                    present_now = alive.alive
+                    live = np.array([name in present_now for name in driver_names])
+                    arrived = np.array([bus.last_tick.get(key, -1) >= k for key in act_keys])
                     if np.all(arrived | ~live) or time.monotonic() > deadline:
                         break
                     take(act_sub.recv(timeout=min(0.05, max(deadline - time.monotonic(), 0.0))))
