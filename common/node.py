@@ -36,7 +36,10 @@ def node_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="wall-clock mode (default lockstep)")
     p.add_argument("--ready-timeout", type=float, default=60.0,
                    help="lockstep: wall seconds to wait for the other participants before tick 0")
-    p.add_argument("--deadline", type=float, default=2.0,
+    # Generous: a dead participant is noticed at once (its liveliness token goes); the deadline
+    # only catches a live but stuck one, and must not fire on a merely slow, loaded machine,
+    # or a lockstep run stops being reproducible (measured: 2 s fired at load 8 on 2 cores).
+    p.add_argument("--deadline", type=float, default=10.0,
                    help="lockstep: wall seconds to wait for a live participant before treating it as absent")
     return p
 

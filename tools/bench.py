@@ -104,7 +104,7 @@ def stack_records(quick: bool = False) -> list[dict]:
         scenario = str(Path(tempfile.mkdtemp(prefix="flexform-bench-")) / "paper-s1-short.toml")
         Path(scenario).write_text(text.replace("t_max = 45.0", "t_max = 3.0"))
     records = []
-    variants = [("lockstep", ())]
+    variants = [("lockstep", ()), ("lockstep-no-recorder", ("--no-record",))]
     for name, extra in variants:
         s = run_stack(scenario, *extra)
         st = s["stack"]

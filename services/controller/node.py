@@ -101,8 +101,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.realtime:  # lockstep: know who takes part before tick 0
             # (short: at a fresh start they are all up already; after a restart, a dead one must
             # not hold the controller back)
-            if not (drivers.wait_for([f"driver-{i}" for i in range(n)], args.deadline)
-                    and tracker.wait_for(["tracker"], args.deadline)):
+            if not (drivers.wait_for([f"driver-{i}" for i in range(n)], 2.0)
+                    and tracker.wait_for(["tracker"], 2.0)):
                 log.warning("event=participants_missing drivers=%s tracker=%s", sorted(drivers.alive),
                             sorted(tracker.alive))
         log.info("event=start pid=%d mode=%s backend=%s form=%s", os.getpid(), mode, args.backend, ctrl.form)

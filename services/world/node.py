@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         pub_odom = [bus.publisher(T.odom(i), Odom) for i in range(n)]
         pub_det = bus.publisher(T.detections(), Detections)
         pub_truth = bus.publisher(T.truth(), Truth)
-        pub_sheet = bus.publisher(T.sheet(), Sheet, reliable=False)
+        pub_sheet = bus.publisher(T.sheet(), Sheet)  # reliable: recordings must be complete
         pub_event = bus.publisher(T.events(), Event)
         act_sub = bus.subscribe(T.actuation(), Actuation, n_robots=n)
         alive = bus.watch_alive("driver-*")

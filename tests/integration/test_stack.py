@@ -27,8 +27,8 @@ def test_paper_s1_through_the_stack(tmp_path):
     rc, s, up = run_up("paper-s1", out=tmp_path / "run", ns="t-s1")
     assert s["mode"] == "lockstep" and s["reached"] and safe(s), s
     assert rc == 0
-    # world, 4 drivers, tracker, controller: separate OS processes, each logging its PID
-    services = ["world", "driver-0", "driver-1", "driver-2", "driver-3", "tracker", "controller"]
+    # recorder, world, 4 drivers, tracker, controller: separate OS processes, each logging its PID
+    services = ["recorder", "world", "driver-0", "driver-1", "driver-2", "driver-3", "tracker", "controller"]
     pids = {name: int(re.search(r"event=start pid=(\d+)", up.log(name)).group(1)) for name in services}
     assert len(set(pids.values())) == len(services)
     assert set(s["stack"]["services"]) == set(services)
@@ -86,7 +86,7 @@ def test_ctrl_c_stops_every_child(tmp_path):
         up.wait_log(r"event=ready service=controller", 60)
         time.sleep(1.0)
         pids = up.child_pids()
-        assert len(pids) == 7
+        assert len(pids) == 8  # recorder, world, 4 drivers, tracker, controller
         t0 = time.monotonic()
         up.proc.send_signal(signal.SIGINT)
         rc, s = up.wait(30)

@@ -1,0 +1,152 @@
+"""Recorder node: every message of flexform/<ns>/** -> <run>/recording.mcap.
+
+A sidecar: the supervisor starts it first (the world waits for its token, so it
+sees tick 0) and stops it last. Zenoh's thread only stamps the receive time and
+queues (key, raw bytes, time); the node loop validates and writes them through
+the core, and flushes the chunk in progress every ``--flush`` seconds, so a
+kill -9 loses at most that much. A restarted recorder writes the next segment
+(recording-1.mcap, ...), never over the previous one. SIGINT/SIGTERM: drain,
+write the seq accounting and the index (finish), exit 0.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import os
+import socket
+import subprocess
+import time
+from collections import deque
+from pathlib import Path
+
+from common.bus import Bus
+from common.config import resolve_scenario_path
+from common.node import ENV_RUN_DIR, StatsFile, load_or_exit, node_parser, setup_logging
+from services.recorder.core import CHUNK_SIZE, RecorderCore, open_next_segment
+
+SERVICE = "recorder"
+ENV_STACK_FILE = "FLEXFORM_STACK_FILE"
+REPO = Path(__file__).resolve().parents[2]
+PACKAGES = ("flexform", "eclipse-zenoh", "cvxpy", "numpy", "pymunk", "mcap", "msgspec")
+BACKLOG_WARN = 50_000  # queued payloads: the recorder is falling behind
+# The loop drains the queue on a period instead of being woken per sample: a wake-up per
+# sample cost 40 % more CPU (thread switches, GIL hand-offs) for nothing (log_time is stamped
+# on arrival anyway).
+POLL_S = 0.02
+
+
+def package_versions() -> dict[str, str]:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def git_commit() -> str:
+    try:
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=5)
+        commit = r.stdout.strip()
+        if r.returncode != 0 or not commit:
+            return "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return commit + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _read_text(path: str | Path | None) -> str:
+    try:
+        return Path(path).read_text() if path else ""
+    except OSError:
+        return ""
+
+
+def run_metadata(args, seed: int, segment: int, path: Path) -> dict[str, str]:
+    """The "flexform" metadata record: everything needed to rerun or re-judge this run."""
+    scenario_path = resolve_scenario_path(args.scenario)
+    stack_path = os.environ.get(ENV_STACK_FILE, "")
+    return {
+        "scenario_path": str(scenario_path), "scenario_toml": _read_text(scenario_path),
+        "stack_path": stack_path, "stack_toml": _read_text(stack_path),
+        "seed": str(seed), "mode": "realtime" if args.realtime else "lockstep", "ns": args.ns,
+        "versions": json.dumps(package_versions()), "git_commit": git_commit(),
+        "segment": str(segment), "file": path.name, "host": socket.gethostname(),
+        "pid": str(os.getpid()), "started_ns": str(time.time_ns()),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = node_parser(SERVICE)
+    p.add_argument("--out", metavar="FILE",
+                   help=f"MCAP file (default ${ENV_RUN_DIR}/recording.mcap); an existing one gets a new segment")
+    p.add_argument("--flush", type=float, default=0.5, help="seconds between chunk flushes (what a crash can lose)")
+    p.add_argument("--chunk-kib", type=int, default=CHUNK_SIZE // 1024, help="chunk size before an early flush")
+    p.add_argument("--nice", type=int, default=10,
+                   help="scheduling niceness increment: the stack's critical path gets the CPU first (default 10)")
+    p.add_argument("--no-validate", action="store_true", help="write payloads without decoding them fully")
+    args = p.parse_args(argv)
+    if not 0 < args.flush <= 1.0:
+        p.error(f"--flush {args.flush} outside (0, 1] s: a crash must lose at most a second")
+    log = setup_logging(SERVICE)
+    sc = load_or_exit(args, SERVICE)
+    if args.nice:
+        os.nice(args.nice)  # a sidecar: it buffers, the lockstep chain must not wait for CPU behind it
+    run_dir = os.environ.get(ENV_RUN_DIR)
+    if args.out is None and not run_dir:
+        p.error(f"give --out FILE or set {ENV_RUN_DIR}")
+    base = Path(args.out) if args.out else Path(run_dir) / "recording.mcap"
+    path, segment, stream = open_next_segment(base)
+    core = RecorderCore(stream, run_metadata(args, sc.seed, segment, path), chunk_size=args.chunk_kib * 1024,
+                        validate=not args.no_validate)
+    core.flush()  # the metadata is on disk before the first message
+    stats = StatsFile(SERVICE)
+    inbox: deque[tuple[str, bytes, int]] = deque()  # appends/pops are thread-safe
+
+    def on_sample(sample) -> None:
+        # Zenoh's thread: stamp, copy, queue. No decoding, no Zenoh calls (DESIGN: never in a callback).
+        inbox.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    def drain() -> int:
+        n = 0
+        while inbox:
+            key, data, t_ns = inbox.popleft()
+            core.add(key, data, t_ns)
+            n += 1
+        return n
+
+    def stats_data() -> dict:
+        rep = core.seq_report()
+        return {"service": SERVICE, "file": str(path), "segment": segment, **rep, "backlog": len(inbox)}
+
+    with Bus(SERVICE, args.ns) as bus:
+        bus.install_signal_handlers()
+        sub = bus.session.declare_subscriber(bus.topics.all(), on_sample)
+        try:
+            bus.announce()  # after the subscription: "alive" implies "listening"
+            log.info("event=start pid=%d file=%s segment=%d mode=%s flush_s=%g", os.getpid(), path, segment,
+                     "realtime" if args.realtime else "lockstep", args.flush)
+            next_flush = time.monotonic() + args.flush
+            while not bus.stopping:
+                bus.recv(timeout=POLL_S)  # the bus holds no subscription: a stop-aware sleep
+                drain()
+                if time.monotonic() >= next_flush:
+                    core.flush()
+                    next_flush = time.monotonic() + args.flush
+                    if len(inbox) > BACKLOG_WARN:
+                        log.warning("event=backlog queued=%d", len(inbox))
+                    stats.write(stats_data())
+        finally:
+            sub.undeclare()  # before the session closes (else the interpreter hangs at exit)
+            drain()
+            report = core.finish({"stopped_ns": str(time.time_ns())})
+            stream.close()
+        stats.write(stats_data(), force=True)
+        log.info("event=stop file=%s written=%d channels=%d gaps=%d missing=%d rejected=%d", path,
+                 report["written"], len(report["channels"]), report["gaps"], report["missing"],
+                 sum(report["rejected"].values()))
+    return 0
