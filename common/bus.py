@@ -27,16 +27,20 @@ is the seeded fault layer (common.faults): at construction the bus reads
 FLEXFORM_FAULTS (a faults TOML), FLEXFORM_SEED and FLEXFORM_MODE (lockstep|realtime),
 and live policy changes arrive on admin/faults (FaultPolicyMsg, applied on the node
 thread in poll, never in Zenoh's callback). ``bus.fault_counts`` counts dropped and
-delayed messages per key (relative to flexform/<ns>/). ``set_receive_filter(fn)``
-replaces the layer (tests); ``Bus(..., fault_layer=False)`` has none (observers).
+delayed messages per key (relative to flexform/<ns>/). Every key can be faulted
+except admin/faults, world/truth and world/events (common.faults.PROTECTED: the
+policy channel and the observer's ground truth); liveliness tokens are not samples.
+``set_receive_filter(fn)`` replaces the layer (tests); ``Bus(..., fault_layer=False)``
+has none (observers: the supervisor, `flexform faults`, monitors).
 
 Clock: ``now`` is the tick in lockstep, ``time.monotonic()`` seconds in realtime.
 Lockstep nodes call ``bus.set_clock(tick)``; in FLEXFORM_MODE=lockstep the clock also
 advances by itself to the newest tick that crossed Zenoh on any key, so a held
 message is released on time even when every message it would wait for is faulted.
 ``bus.last_tick[key]`` is the newest tick that crossed Zenoh on a key, delivered or
-not, so lockstep bookkeeping never waits for a withheld message; ``recv`` returns
-early (maybe empty) when a message arrived but was withheld, so a loop re-checks it.
+not, so lockstep bookkeeping never waits for a withheld message; in lockstep ``recv``
+returns early (maybe empty) when a message arrived but was withheld, so a loop
+re-checks it. ``poll`` returns deliveries oldest tick first across subscriptions.
 
 Validation (every subscriber): decode (common.messages) plus plausible ticks: a tick
 older than the newest already seen on that key, or more than MAX_TICKS_AHEAD past
@@ -51,38 +55,30 @@ import heapq
 import itertools
 import logging
 import os
-import re
 import signal
 import threading
 import time
-import weakref
 from collections import deque
 from collections.abc import Callable, Iterable
-from pathlib import Path
 from typing import NamedTuple
 
 import msgspec
 import zenoh
 
 from common.config import ConfigError
-from common.faults import FaultLayer, check_key, load_faults, make_policy
 from common.messages import FaultPolicyMsg, Message, MessageError, decode, encode, type_for_key
+from common.presence import AliveWatch
+from common.receive import ENV_FAULTS, ENV_RUN_DIR, ENV_SEED, MAX_TICKS_AHEAD, NodeFaults, TickGuard
 from common.topics import Kind, Topics, parse_key, validate_service
+from common.zenoh_conf import ENV_CONNECT, ENV_LISTEN, close_at_exit, endpoints, profile_path
 
 log = logging.getLogger("flexform.bus")
 
-PROFILE_DIR = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
-ENV_CONNECT = "FLEXFORM_ZENOH_CONNECT"
-ENV_LISTEN = "FLEXFORM_ZENOH_LISTEN"
-ENV_PROFILE = "FLEXFORM_ZENOH_PROFILE"
-ENV_FAULTS = "FLEXFORM_FAULTS"  # path of a faults TOML (common.faults.load_faults)
-ENV_SEED = "FLEXFORM_SEED"
 ENV_MODE = "FLEXFORM_MODE"  # lockstep | realtime
-ENV_RUN_DIR = "FLEXFORM_RUN_DIR"  # the layer writes <run>/faults/<service>.json there
 MODES = ("lockstep", "realtime")
 REJECT_LOG_PERIOD = 1.0  # s between "rejected" log lines per key (the counter is exact)
-MAX_TICKS_AHEAD = 1000  # a tick this far past the newest one seen is implausible
-REANCHOR_S = 2.0  # after this long without any message the newest tick is forgotten
+__all__ = ["Bus", "Delivery", "Publisher", "Subscription", "AliveWatch", "deliver_now", "MAX_TICKS_AHEAD",
+           "ENV_CONNECT", "ENV_LISTEN", "ENV_FAULTS", "ENV_SEED", "ENV_MODE", "ENV_RUN_DIR"]
 OPERATOR_KINDS = (Kind.TARGET, Kind.FAULTS)  # ticks set by people, not the world's clock
 
 ReceiveFilter = Callable[[str, Message, float], Iterable[tuple[float, Message]]]
@@ -96,33 +92,6 @@ def deliver_now(key: str, msg: Message, now: float) -> list[tuple[float, Message
 class Delivery(NamedTuple):
     key: str
     msg: Message
-
-
-# Zenoh ignores a malformed connect endpoint silently; catch the common slips here.
-_ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws)/(\[[0-9a-fA-F:.]+\]|[^\s/:\[\]]+):\d{1,5}(#\S*)?$")
-
-
-def _endpoints(arg: Iterable[str] | None, env: str) -> list[str] | None:
-    if arg is not None:
-        eps, source = [str(e) for e in arg], "argument"
-    elif (value := os.environ.get(env)) is not None:
-        eps, source = [e.strip() for e in value.split(",") if e.strip()], env
-    else:
-        return None
-    for e in eps:
-        if e.split("/", 1)[0] in ("tcp", "udp", "tls", "quic", "ws") and not _ENDPOINT_RE.match(e):
-            raise ValueError(f"{source}: Zenoh endpoint {e!r} is not like tcp/127.0.0.1:7447")
-    return eps
-
-
-def _profile_path(profile: str | os.PathLike | None) -> Path:
-    profile = profile or os.environ.get(ENV_PROFILE) or "local"
-    path = Path(profile)
-    if path.suffix != ".json5":
-        path = PROFILE_DIR / f"{profile}.json5"
-    if not path.is_file():
-        raise FileNotFoundError(f"Zenoh profile {profile!r} not found at {path}")
-    return path
 
 
 class Publisher:
@@ -150,6 +119,15 @@ class Publisher:
         self._pub.put(encode(sent))
         self._seq += 1
         return sent
+
+    def wait_matched(self, timeout: float) -> bool:
+        """Wait until at least one subscriber matches this key; False on timeout."""
+        deadline = time.monotonic() + timeout
+        while not self._pub.matching_status.matching:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
 
     def undeclare(self) -> None:
         self._pub.undeclare()
@@ -214,7 +192,8 @@ class Subscription:
             if robot is not None and getattr(msg, "robot", robot) != robot:
                 raise MessageError(f"robot {msg.robot} sent on robot {robot}'s key")
             if kind not in OPERATOR_KINDS:
-                self._bus._check_tick(key, msg.tick)
+                bus = self._bus
+                bus._ticks.check(key, msg.tick, bus._clock if bus.mode != "realtime" else None)
             return msg
         except MessageError as e:
             self._bus._reject(key, e.reason)
@@ -225,14 +204,24 @@ class Subscription:
         bus = self._bus
         bus.announce()
         bus._poll_admin()
-        decoded = []
+        decoded = self._ingest()
+        return self._deliver(decoded, bus.now())
+
+    def _ingest(self) -> list[tuple[str, Message]]:
+        """Decode and validate the inbox; every valid message counts as arrived (last_tick)."""
+        bus, out = self._bus, []
         for key, data in self._take():
             msg = self._decode(key, data)
             if msg is None:
                 continue
-            bus._arrived(key, msg.tick, self._key_info[key][2] not in OPERATOR_KINDS)
-            decoded.append((key, msg))
-        now = bus.now()
+            bus._ticks.arrived(key, msg.tick, self._key_info[key][2] not in OPERATOR_KINDS)
+            bus._arrival = True
+            out.append((key, msg))
+        return out
+
+    def _deliver(self, decoded: list[tuple[str, Message]], now: float) -> list[Delivery]:
+        """Fault-filter the decoded messages; release the held ones that are due at now."""
+        bus = self._bus
         fresh: list[Delivery] = []
         for key, msg in decoded:
             for at, m in bus._filter(key, msg, now):
@@ -260,53 +249,6 @@ class Subscription:
         self._sub.undeclare()
 
 
-class AliveWatch:
-    """Presence of services from their liveliness tokens (history included)."""
-
-    def __init__(self, bus: Bus, pattern: str):
-        self._bus = bus
-        self._prefix = bus.topics.alive("x")[:-1]
-        self._events: deque[tuple[str, bool]] = deque()
-        self._alive: set[str] = set()
-        if "/" in pattern:
-            raise ValueError(f"alive pattern {pattern!r} must be one key chunk")
-        if pattern != "*" and "$*" not in pattern:
-            pattern = pattern.replace("*", "$*")  # Zenoh spells a wildcard inside a chunk "$*"
-        self._sub = bus.session.liveliness().declare_subscriber(
-            self._prefix + pattern, self._on_sample, history=True)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        service = str(sample.key_expr)[len(self._prefix):]
-        self._events.append((service, sample.kind == zenoh.SampleKind.PUT))
-        self._bus._presence.set()
-        self._bus._wake.set()
-
-    def poll(self) -> list[tuple[str, bool]]:
-        """Changes since the last poll as (service, present), oldest first."""
-        changes = []
-        while self._events:
-            service, present = self._events.popleft()
-            (self._alive.add if present else self._alive.discard)(service)
-            changes.append((service, present))
-        return changes
-
-    @property
-    def alive(self) -> frozenset[str]:
-        self.poll()
-        return frozenset(self._alive)
-
-    def wait_for(self, services: Iterable[str], timeout: float, present: bool = True) -> bool:
-        """Wait until every service is present (or, present=False, gone); False on timeout."""
-        wanted = set(services)
-        done = (lambda: wanted <= self.alive) if present else (lambda: not wanted & self.alive)
-        # Not cut short by a stop request: a stopping supervisor waits for its children to go.
-        return bool(self._bus._wait(lambda: done() or [], timeout, announce=False, stoppable=False,
-                                    presence=False))
-
-    def undeclare(self) -> None:
-        self._sub.undeclare()
-
-
 class Bus:
     """The process's Zenoh session for one service in one namespace."""
 
@@ -321,21 +263,14 @@ class Bus:
         self.mode = mode or os.environ.get(ENV_MODE) or None
         if self.mode is not None and self.mode not in MODES:
             raise ValueError(f"{ENV_MODE}/mode must be one of {', '.join(MODES)}, got {self.mode!r}")
-        self.faults: FaultLayer | None = None
-        if fault_layer:
-            path = os.environ.get(ENV_FAULTS)
-            seed = os.environ.get(ENV_SEED, "0")
-            if not seed.lstrip("-").isdigit():
-                raise ValueError(f"{ENV_SEED} must be an integer, got {seed!r}")
-            self.faults = FaultLayer(load_faults(path) if path else (), int(seed))
-        self._newest: int | None = None  # newest valid tick on any clocked key
-        self._newest_at = 0.0
+        self.faults = NodeFaults(self.service, self.mode) if fault_layer else None
+        self._ticks = TickGuard()
+        self.last_tick = self._ticks.last_tick  # newest valid tick per key, delivered or not
         self._arrival = False  # a message arrived (delivered or withheld) since the last check
         self._admin: Subscription | None = None
         self._received: dict[str, int] = {}  # written on Zenoh's thread: read via the property
         self._overflowed: dict[str, int] = {}
         self.rejected: dict[str, int] = {}  # failed decode/validation, per key (node thread)
-        self.last_tick: dict[str, int] = {}  # newest valid tick per key, delivered or not
         self._filter: ReceiveFilter = self._fault_filter if self.faults else deliver_now
         self._clock: float | None = None
         self._wake = threading.Event()
@@ -350,18 +285,18 @@ class Bus:
         self._closed = False
         self._close_lock = threading.Lock()
 
-        conf = zenoh.Config.from_file(str(_profile_path(profile)))
+        conf = zenoh.Config.from_file(str(profile_path(profile)))
         for name, arg, env in (("connect", connect, ENV_CONNECT), ("listen", listen, ENV_LISTEN)):
-            eps = _endpoints(arg, env)
+            eps = endpoints(arg, env)
             if eps is not None:
                 conf.insert_json5(f"{name}/endpoints", msgspec.json.encode(eps).decode())
         self.session = zenoh.open(conf)
-        _close_at_exit(self)
+        close_at_exit(self)
         if self.faults is not None:  # internal: its messages change the policy, never reach the loop
             self._admin = Subscription(self, self.topics.faults(), FaultPolicyMsg, False, None, 1000)
-            self._write_policy()
+            self.faults.write_policy()
         log.info("service=%s event=bus_open ns=%s zid=%s connect=%s listen=%s", service, ns,
-                 self.session.zid(), _endpoints(connect, ENV_CONNECT), _endpoints(listen, ENV_LISTEN))
+                 self.session.zid(), endpoints(connect, ENV_CONNECT), endpoints(listen, ENV_LISTEN))
 
     # -- declarations ---------------------------------------------------------------------
     def publisher(self, key: str, msg_type: type[Message], reliable: bool = True) -> Publisher:
@@ -413,27 +348,8 @@ class Bus:
         """Lockstep: max(set_clock tick, newest tick seen); realtime: monotonic seconds."""
         if self.mode == "lockstep":
             clock = -1 if self._clock is None else self._clock
-            return max(clock, -1 if self._newest is None else self._newest)
+            return max(clock, -1 if self._ticks.newest is None else self._ticks.newest)
         return time.monotonic() if self._clock is None else self._clock
-
-    def _check_tick(self, key: str, tick: int) -> None:
-        """MessageError unless tick is plausible on key (see the module docstring)."""
-        last = self.last_tick.get(key)
-        if last is not None and tick < last:
-            raise MessageError(f"old tick {tick} < newest {last} on this key")
-        ref = self._clock if (self._clock is not None and self.mode != "realtime") else None
-        if self._newest is not None and time.monotonic() - self._newest_at < REANCHOR_S:
-            ref = self._newest if ref is None else max(ref, self._newest)
-        if ref is not None and tick > ref + MAX_TICKS_AHEAD:
-            raise MessageError(f"tick {tick} implausibly far ahead of {int(ref)}")
-
-    def _arrived(self, key: str, tick: int, clocked: bool) -> None:
-        if tick > self.last_tick.get(key, -1):
-            self.last_tick[key] = tick
-        if clocked and (self._newest is None or tick >= self._newest):
-            self._newest = tick
-            self._newest_at = time.monotonic()
-        self._arrival = True
 
     def _fault_filter(self, key: str, msg: Message, now: float) -> list[tuple[float, Message]]:
         rel = key[len(self.topics.prefix) + 1:]
@@ -443,26 +359,12 @@ class Bus:
     @property
     def fault_counts(self) -> dict[str, dict[str, int]]:
         """{key under flexform/<ns>/: {"dropped": n, "delayed": n}} (a snapshot)."""
-        if self.faults is None:
-            return {}
-        return {k: dict(v) for k, v in self.faults.counts.items()}
+        return {} if self.faults is None else self.faults.snapshot_counts
 
     def apply_fault_policy(self, msg: FaultPolicyMsg) -> None:
-        """Apply one admin/faults message; ConfigError if its key or parameters are bad."""
-        if self.faults is None:
-            return
-        source = f"admin/faults seq {msg.seq}"
-        if msg.op == "set":
-            pol = make_policy(msg.key_expr, msg.params, source)
-            self.faults.set(pol)
-            log.info("service=%s event=faults_set policy=%r", self.service, pol.describe())
-        else:
-            expr = check_key(msg.key_expr, source, "key_expr")
-            if msg.params:
-                raise ConfigError(source, "params", "clear takes no parameters")
-            n = self.faults.clear(expr)
-            log.info("service=%s event=faults_clear key=%s removed=%d", self.service, expr, n)
-        self._write_policy()
+        """Apply one admin/faults message now; ConfigError if its key or parameters are bad."""
+        if self.faults is not None:
+            self.faults.apply(msg)
 
     def _poll_admin(self) -> None:
         if self._admin is None:
@@ -472,25 +374,9 @@ class Bus:
             if msg is None:
                 continue
             try:
-                self.apply_fault_policy(msg)
+                self.faults.apply(msg)
             except ConfigError as e:
                 self._reject(key, f"{e.field}: {e.problem}")
-
-    def _write_policy(self) -> None:
-        """<run>/faults/<service>.json: what `flexform faults show` reads."""
-        run = os.environ.get(ENV_RUN_DIR)
-        if not run or self.faults is None:
-            return
-        path = Path(run) / "faults" / f"{self.service}.json"
-        data = {"service": self.service, "mode": self.mode, "seed": self.faults.seed,
-                "policies": self.faults.snapshot(), "updated_ns": time.time_ns()}
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(msgspec.json.encode(data).decode())
-            tmp.replace(path)
-        except OSError as e:  # reporting only: never stop a node over it
-            log.warning("service=%s event=faults_file_failed error=%s", self.service, e)
 
     def poll(self) -> list[Delivery]:
         """Everything deliverable now from every subscription, oldest tick first.
@@ -500,7 +386,9 @@ class Bus:
         """
         self.announce()
         self._poll_admin()
-        out = [d for sub in self._subs for d in sub.poll()]
+        decoded = [sub._ingest() for sub in self._subs]  # first every arrival: it moves the clock
+        now = self.now()
+        out = [d for sub, dec in zip(self._subs, decoded, strict=True) for d in sub._deliver(dec, now)]
         out.sort(key=lambda d: d.msg.tick)  # stable: arrival order within a tick
         return out
 
@@ -610,19 +498,3 @@ class Bus:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _close_at_exit(bus: Bus) -> None:
-    # A callback subscriber owns a non-daemon thread that threading._shutdown joins before
-    # atexit runs: the interpreter hangs at exit unless the session is closed first.
-    ref = weakref.ref(bus)
-
-    def close() -> None:
-        if (b := ref()) is not None:
-            b.close()
-
-    register = getattr(threading, "_register_atexit", None)
-    try:
-        (register or __import__("atexit").register)(close)
-    except RuntimeError:  # interpreter already shutting down
-        pass

@@ -69,7 +69,7 @@ class FaultPolicy:
     delay: float = 0.0  # ticks (lockstep) or ms (realtime)
     jitter: float = 0.0  # +- this much on top of delay, same unit
     reorder: float = 0.0  # probability a message is held back reorder_by more
-    reorder_by: float = 1.0
+    reorder_by: float = 2.0  # must exceed the spacing of messages to overtake the next one
     burst_p_enter: float = 0.0  # Gilbert-Elliott: good -> bad per message
     burst_p_leave: float = 1.0  # bad -> good per message
     burst_loss: float = 1.0  # loss probability in the bad state
@@ -257,10 +257,13 @@ class FaultLayer:
         self._chains: dict[tuple[int, str], _Chain] = {}
 
     # -- the table ----------------------------------------------------------------------
-    def set(self, pol: FaultPolicy) -> None:
-        """Add pol, or replace the policy with the same key expression."""
+    def set(self, pol: FaultPolicy) -> bool:
+        """Add pol, or replace the policy with the same key expression; False if already so."""
+        if pol in self.policies:
+            return False
         self.policies = [p for p in self.policies if p.key != pol.key] + [pol]
         self._changed()
+        return True
 
     def clear(self, key_expr: str = "**") -> int:
         """Remove every policy whose expression key_expr includes; returns how many."""

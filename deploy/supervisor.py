@@ -120,8 +120,9 @@ class Supervisor:
         wall0 = time.monotonic()
         book = Books(self.sc, self.stack.hold_reached_s)
         try:
+            # no fault layer: the supervisor keeps the books from what was really sent
             with Bus("supervisor", self.ns, profile=self.stack.zenoh_profile,
-                     listen=[f"tcp/{self.host}:{self.port}"], connect=[]) as bus:
+                     listen=[f"tcp/{self.host}:{self.port}"], connect=[], fault_layer=False) as bus:
                 T = bus.topics
                 bus.subscribe(T.truth(), Truth, n_robots=self.sc.n)
                 bus.subscribe(T.status(), ControllerStatus)

@@ -173,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-TOOLS = ("tools.monitor", "tools.replay", "tools.report")  # modules with register(subparsers): their own subcommands
+TOOLS = ("tools.monitor", "tools.replay", "tools.report", "tools.faults", "tools.chaos")  # modules with register(subparsers): their own subcommands
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -187,7 +187,7 @@ def live(rec: rr.RecordingStream, ns: str, connect: list[str] | None, profile: s
     mon.setup()
     period = 1.0 / rate
     try:
-        bus = Bus(SERVICE, ns, profile=profile, connect=connect)
+        bus = Bus(SERVICE, ns, profile=profile, connect=connect, fault_layer=False)  # an observer
     except (ValueError, FileNotFoundError) as e:  # a malformed endpoint, namespace or profile
         return _bad_input(str(e))
     with bus:

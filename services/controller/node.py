@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections import deque
 
 import numpy as np
 
@@ -25,6 +26,7 @@ from services.controller.cbf_rows import Obstacles
 from services.controller.core import Controller
 
 SERVICE = "controller"
+HISTORY = 256  # ticks of sent commands kept, to predict stale states
 
 
 def predict_state(p, v, u_last, ticks: int, hold: int, alpha: float, dt: float):
@@ -76,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     p = node_parser(SERVICE)
     p.add_argument("--backend", choices=("cvxpy", "daqp"), default="cvxpy")
     p.add_argument("--form", choices=("paper", "sound"))
-    p.add_argument("--cmd-timeout", type=int, default=3, help="the drivers' watchdog, in control periods")
+    p.add_argument("--cmd-timeout", type=int, default=6, help="the drivers' watchdog, in control periods")
     args = p.parse_args(argv)
     log = setup_logging(SERVICE)
     sc = load_or_exit(args, SERVICE)
@@ -110,8 +112,8 @@ def main(argv: list[str] | None = None) -> int:
         state_keys = [T.state(i) for i in range(n)]
         driver_names = [f"driver-{i}" for i in range(n)]
         tracks: Tracks | None = None
-        U_last = np.zeros((2, n))
-        U_tick = np.full(n, -(10**9))
+        U_hist: dict[int, np.ndarray] = {}  # tick -> U (2 x n) sent for it, the last HISTORY ticks
+        latency: deque[int] = deque(maxlen=50)  # ticks between K and the freshest state, per tick
         done_tick, K, first_seen = -1, -1, 0.0
         while not bus.stopping:
             for _, m in bus.recv(timeout=0.05 if K <= done_tick else min(wait_s, 0.01)):
@@ -119,10 +121,6 @@ def main(argv: list[str] | None = None) -> int:
                     hops.add("driver->controller", m.stamp_ns)
                     if m.robot not in states or m.tick > states[m.robot].tick:
                         states[m.robot] = m
-                    if m.tick > K:
-                        K, first_seen = m.tick, time.monotonic()
-                        if not args.realtime:
-                            bus.set_clock(K)  # lockstep: the fault layer's delays count in ticks
                 elif isinstance(m, Tracks):
                     hops.add("tracker->controller", m.stamp_ns)
                     if tracks is None or m.tick >= tracks.tick:
@@ -130,6 +128,15 @@ def main(argv: list[str] | None = None) -> int:
                 elif isinstance(m, Target):
                     ctrl.set_target(np.array(m.P_d, float).T, m.s_d, m.theta_d)
                     log.info("event=target tick=%d s_d=%g theta_d=%g", m.tick, m.s_d, m.theta_d)
+            # K: the newest tick whose state crossed Zenoh, delivered or withheld by the fault layer
+            arrived = max(bus.last_tick.get(k, -1) for k in state_keys)
+            if arrived > K:
+                if K < 0 and arrived == 0:  # here since tick 0: every robot is still at rest at its start
+                    for i in range(n):
+                        states.setdefault(i, State(tick=0, t=0.0, robot=i, p=tuple(sc.start[:, i]), v=(0.0, 0.0)))
+                K, first_seen = arrived, time.monotonic()
+                if not args.realtime:
+                    bus.set_clock(K)  # lockstep: the fault layer's delays count in ticks
             if K <= done_tick or len(states) < n:
                 continue
             live = drivers.alive
@@ -142,20 +149,29 @@ def main(argv: list[str] | None = None) -> int:
                             {i: s.tick for i, s in states.items()}, None if tracks is None else tracks.tick,
                             sorted(live))
             t0 = time.perf_counter()
+            # Command latency L, estimated as the state latency (a symmetric network): the command
+            # computed now acts L ticks later, so plan for the state at K + L; at tick j the robots
+            # apply the command sent for j - L.
+            latency.append(K - max(s.tick for s in states.values()))
+            L = min(int(np.median(latency)), args.cmd_timeout - 1)
             P, Pdot = np.zeros((2, n)), np.zeros((2, n))
+            nan = np.full((2, n), np.nan)
             for i, s in states.items():
-                if s.tick >= K:
+                if s.tick >= K + L:
                     P[:, i], Pdot[:, i] = s.p, s.v
-                else:  # stale: predict forward (DESIGN §5)
-                    hold = max(0, args.cmd_timeout - (s.tick - U_tick[i]))
-                    P[:, i], Pdot[:, i] = predict_state(s.p, s.v, U_last[:, i], K - s.tick, hold,
+                else:  # stale: predict forward with the commands sent meanwhile (DESIGN §5)
+                    u = np.array([U_hist.get(k - L, nan)[:, i] for k in range(s.tick, min(K + L, s.tick + HISTORY))])
+                    hold = len(u) if driver_names[i] in live else 0  # no driver: the world brakes it
+                    P[:, i], Pdot[:, i] = predict_state(s.p, s.v, u.reshape(-1, 2), K + L - s.tick, hold,
                                                         float(sc.alpha[i]), dt)
-            extra = 0.0 if tracks is None else max(K - tracks.tick, 0) * dt
+            extra = 0.0 if tracks is None else max(K + L - tracks.tick, 0) * dt
             U, d = ctrl.step(P, Pdot, obstacles_from_tracks(tracks, extra), K * dt)
             t = K * dt
             for i in range(n):
                 pub_cmd[i].put(Cmd(tick=K, t=t, robot=i, u=U[:, i].tolist(), fallback=d.fallback))
-            U_last[:], U_tick[:] = U, K
+            U_hist[K] = U
+            for k in [k for k in U_hist if k <= K - HISTORY]:
+                del U_hist[k]
             ms = (time.perf_counter() - t0) * 1e3
             tick_ms.append(ms)
             pub_status.put(ControllerStatus(

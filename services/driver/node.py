@@ -32,7 +32,7 @@ def percentiles(xs: list[float]) -> dict:
 def main(argv: list[str] | None = None) -> int:
     p = node_parser("driver")
     p.add_argument("--robot", type=int, required=True, help="robot index, 0-based")
-    p.add_argument("--cmd-timeout", type=int, default=3, help="control periods without a fresh command before braking")
+    p.add_argument("--cmd-timeout", type=int, default=6, help="control periods without a fresh command before braking")
     args = p.parse_args(argv)
     service = f"driver-{args.robot}"
     log = setup_logging(service)

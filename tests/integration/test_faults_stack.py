@@ -1,0 +1,99 @@
+"""The fault layer in the real stack (`flexform up --faults`), lockstep.
+
+- The same faulty run twice with the same seed gives identical summaries
+  (acceptance 2); another seed gives other fault decisions.
+- A command outage (acceptance 4): every robot/*/cmd dropped for 1 s of sim time
+  while the robots move at speed: no contact, the drivers' watchdogs brake the
+  robots to rest, and after the outage the run recovers and reaches the target.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from common.bus import Bus
+from common.messages import Truth
+
+from .stack_util import Up, run_up, scenario_variant
+
+pytestmark = pytest.mark.timeout(400)
+
+FAULTS = """
+[[fault]]
+key = "robot/*/state"
+drop = 0.1
+delay = 3
+jitter = 1
+burst = { p_enter = 0.01, p_leave = 0.3 }
+
+[[fault]]
+key = "robot/*/cmd"
+drop = 0.1
+delay = 2
+jitter = 1
+reorder = 0.05
+
+[[fault]]
+key = "obstacles/tracks"
+drop = 0.2
+delay = 3
+"""
+WALL_CLOCK = {"wall_s", "realtime_factor", "tick_ms", "qp_ms", "pids", "state_to_cmd_ms", "hops_ms"}
+
+
+def without_wall_clock(x):
+    if isinstance(x, dict):
+        return {k: without_wall_clock(v) for k, v in x.items() if k not in WALL_CLOCK}
+    if isinstance(x, list):
+        return [without_wall_clock(v) for v in x]
+    return x
+
+
+def test_same_faulty_run_twice_same_seed_identical_summaries(tmp_path):
+    sc = scenario_variant(tmp_path, "paper-s1", t_max=2.5)
+    faults = tmp_path / "faults.toml"
+    faults.write_text(FAULTS)
+    runs = [run_up(str(sc), "--faults", str(faults), "--seed", seed, out=tmp_path / f"r{k}", ns=f"t-fdet-{k}")[1]
+            for k, seed in enumerate(("11", "11", "12"))]
+    a, b, c = runs
+    assert a["faults"]["dropped"] > 0 and a["faults"]["delayed"] > 0
+    assert set(a["faults"]["per_key"]) >= {"robot/0/state", "robot/3/cmd", "obstacles/tracks"}
+    assert a["t_end"] == pytest.approx(2.5) and a["stack"]["deadline_misses"] == 0
+    assert without_wall_clock(a) == without_wall_clock(b)
+    assert a["faults"]["per_key"] != c["faults"]["per_key"]  # the seed decides the faults
+    assert not any(a["contacts"].values())
+
+
+def test_command_outage_brakes_the_robots_then_the_run_recovers(tmp_path):
+    faults = tmp_path / "outage.toml"  # t = 1 s .. 2 s: the robots are near top speed (~2.5 m/s)
+    faults.write_text('[[fault]]\nkey = "robot/*/cmd"\ndrop = 1.0\nfrom_tick = 100\nto_tick = 200\n')
+    up = Up("paper-s1", "--faults", str(faults), out=tmp_path / "run", ns="t-outage")
+    P: dict[int, np.ndarray] = {}
+    try:
+        port = up.port()
+        with Bus("observer", "t-outage", connect=[f"tcp/127.0.0.1:{port}"], fault_layer=False) as bus:
+            truth = bus.subscribe(bus.topics.truth(), Truth, n_robots=4)
+            bus.announce()
+            deadline = time.monotonic() + 240
+            while max(P, default=-1) < 300 and time.monotonic() < deadline:
+                for d in truth.recv(timeout=0.5):
+                    P[d.msg.tick] = np.array(d.msg.robots)
+        rc, s = up.wait(300)
+    finally:
+        up.close()
+    assert all(k in P for k in range(90, 300)), f"observer missed ticks (got {min(P, default=None)}..)"
+    dt = 0.01
+    speed = {k: np.hypot(*(P[k + 1] - P[k]).T).max() / dt for k in range(90, 299)}
+    assert min(speed[k] for k in range(90, 100)) > 1.0  # moving at speed when the outage starts
+    assert max(speed[k] for k in range(170, 200)) < 0.02  # braked to rest without any command
+    assert max(speed[k] for k in range(230, 299)) > 0.2  # commands back: moving again
+    assert not any(s["contacts"].values()), s["contacts"]
+    assert s["reached"], s
+    assert s["faults"]["dropped"] == 4 * 100 and s["faults"]["delayed"] == 0
+    for i in range(4):
+        st = json.loads((tmp_path / "run" / "stats" / f"driver-{i}.json").read_text())
+        assert st["braking_ticks"] >= 90, st  # the watchdog, not the controller, stopped it
