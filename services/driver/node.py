@@ -105,9 +105,13 @@ def main(argv: list[str] | None = None) -> int:
                         # lockstep run must not begin with this robot acting without commands.
                         seen_controller = ctrl.wait_for(["controller"], args.deadline)
                     deadline = time.monotonic() + args.deadline
+                    resend = time.monotonic() + 1.0
                     while (not bus.stopping and bus.last_tick.get(T.cmd(i), -1) < m.tick
                            and "controller" in ctrl.alive and time.monotonic() < deadline):
                         take_cmds(cmd_sub.recv(timeout=0.05))
+                        if time.monotonic() > resend:  # a state lost to a link still coming up
+                            pub_state.put(State(tick=m.tick, t=m.t, robot=i, p=m.p, v=m.v))
+                            resend = time.monotonic() + 1.0
                     take_cmds(cmd_sub.poll())
                     if bus.last_tick.get(T.cmd(i), -1) < m.tick:
                         log.warning("event=no_cmd tick=%d controller_alive=%s", m.tick, "controller" in ctrl.alive)

@@ -33,9 +33,13 @@ def main(argv: list[str] | None = None) -> int:
         pub = bus.publisher(bus.topics.tracks(), Tracks)
         bus.announce()
         log.info("event=start pid=%d mode=%s", os.getpid(), "realtime" if args.realtime else "lockstep")
+        last = -1  # newest detections tick used
         while not bus.stopping:
             for _, m in bus.recv(timeout=0.2):
                 hops.add("world->tracker", m.stamp_ns)
+                if m.tick <= last:  # a repeated tick must not update the filter twice
+                    continue
+                last = m.tick
                 if not args.realtime:
                     bus.set_clock(m.tick)  # lockstep: the fault layer's delays count in ticks
                 tracks = core.update(m.t, [(d.id, d.p, d.r) for d in m.obstacles])

@@ -40,6 +40,7 @@ def truth_msg(world: World, tr) -> Truth:
 def main(argv: list[str] | None = None) -> int:
     p = node_parser(SERVICE)
     p.add_argument("--wait-for", default="", help="comma-separated services to wait for before tick 0")
+    p.add_argument("--settle", type=float, default=1.0, help="s to let the Zenoh mesh settle before tick 0")
     args = p.parse_args(argv)
     log = setup_logging(SERVICE)
     sc = load_or_exit(args, SERVICE)
@@ -68,6 +69,10 @@ def main(argv: list[str] | None = None) -> int:
                     and alive.wait_for(drivers, args.ready_timeout)):
                 log.error("event=not_ready missing=%s", sorted(set(wanted) - everyone.alive))
                 return 3
+            # A token can reach us through the rendezvous before the peers' direct links and
+            # subscriptions are all up (measured: ~100 ms); a first tick sent into that gap is
+            # lost and the run is no longer reproducible. Let the mesh settle first.
+            time.sleep(args.settle)
         driver_names = [f"driver-{i}" for i in range(n)]
         act_keys = [T.actuation(i) for i in range(n)]
         U = np.zeros((2, n))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -64,20 +65,30 @@ def test_realtime_keeps_wall_clock_pace(tmp_path):
     assert "deadline_misses" in s["stack"]
 
 
-def test_kill_a_driver_mid_run(tmp_path):
-    up = Up("paper-s1", out=tmp_path / "run", ns="t-kill")
+@pytest.mark.parametrize("victim", ["driver-2", "controller", "tracker"])
+def test_kill_9_mid_run(tmp_path, victim):
+    """kill -9 at about t = 5 s: no contact, the supervisor restarts it, the target is reached."""
+    up = Up("paper-s1", out=tmp_path / "run", ns=f"t-kill-{victim}")
     try:
         up.wait_log(r"event=ready service=controller", 60)
-        time.sleep(3.0)
-        victim = up.pid("driver-2")
-        os.kill(victim, signal.SIGKILL)
-        up.wait_log(r"event=restart service=driver-2 pid=(\d+)", 30)
+        stats = tmp_path / "run" / "stats" / "world.json"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # the world's stats file carries sim time
+            try:
+                if json.loads(stats.read_text())["t"] >= 5.0:
+                    break
+            except (OSError, ValueError, KeyError):
+                pass
+            time.sleep(0.05)
+        os.kill(up.pid(victim), signal.SIGKILL)
+        up.wait_log(rf"event=restart service={victim} pid=(\d+)", 30)
         rc, s = up.wait(300)
     finally:
         up.close()
-    assert s["stack"]["services"]["driver-2"]["restarts"] == 1
+    assert s["stack"]["services"][victim]["restarts"] == 1
     assert not any(s["contacts"].values()) and s["reached"], s
-    assert s["stack"]["absent_robot_ticks"] > 0  # robot 2 braked on its own while its driver was gone
+    if victim == "driver-2":
+        assert s["stack"]["absent_robot_ticks"] > 0  # robot 2 braked on its own while its driver was gone
 
 
 def test_ctrl_c_stops_every_child(tmp_path):
