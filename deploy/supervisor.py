@@ -346,14 +346,13 @@ class Books:
         return out
 
     def summary(self, sup: Supervisor) -> dict:
-        st = self.last_status
         stats = read_stats(sup.run_dir)
         drivers = [v for k, v in stats.items() if k.startswith("driver-")]
         lat_p50 = [d["state_to_cmd_ms"]["p50"] for d in drivers if d.get("state_to_cmd_ms", {}).get("p50") is not None]
         lat_p99 = [d["state_to_cmd_ms"]["p99"] for d in drivers if d.get("state_to_cmd_ms", {}).get("p99") is not None]
         ctrl = stats.get("controller", {})
         world = stats.get("world", {})
-        return {
+        out = {
             "schema_version": SCHEMA_VERSION,
             "scenario": self.sc.name,
             "mode": "realtime" if sup.realtime else "lockstep",
@@ -366,16 +365,7 @@ class Books:
             "t_max": self.sc.t_max,
             "interrupted": sup.interrupted,
             "failed_service": sup.failed,
-            "reached": self.t_reached is not None and st is not None and st.t - self.t_reached >= self.hold,
-            "t_reached": None if self.t_reached is None else round(self.t_reached, 4),
-            "t_end": round(self.t, 4),
-            "final": {"gamma": st.gamma, "e_s": st.e_s, "e_theta": st.e_theta, "e_g": st.e_g_norm,
-                      "P": self.final_P} if st else None,
-            **self.metrics.safety(),
-            "max_strain": round(self.max_strain, 6),
-            "controller": {"ticks": self.statuses, "tick_ms": tick_stats(self.tick_ms),
-                           "qp_ms": tick_stats(self.qp_ms), "infeasible": self.infeasible,
-                           "fallbacks": self.fallbacks, "brakes": ctrl.get("brakes")},
+            **self.outcome(),
             "stack": {
                 "services": {c.name: {"restarts": c.restarts, "pids": c.pids,
                                       "rejected": int(sum(stats.get(c.name, {}).get("rejected", {}).values()))}
@@ -390,6 +380,24 @@ class Books:
                 "digests": self.digests(stats),
             },
             "faults": sum_faults(stats),
+        }
+        out["controller"]["brakes"] = ctrl.get("brakes")
+        return out
+
+    def outcome(self) -> dict:
+        """What the run achieved, from the books alone (summary.json and `flexform report` share it)."""
+        st = self.last_status
+        return {
+            "reached": self.t_reached is not None and st is not None and st.t - self.t_reached >= self.hold,
+            "t_reached": None if self.t_reached is None else round(self.t_reached, 4),
+            "t_end": round(self.t, 4),
+            "final": {"gamma": st.gamma, "e_s": st.e_s, "e_theta": st.e_theta, "e_g": st.e_g_norm,
+                      "P": self.final_P} if st else None,
+            **self.metrics.safety(),
+            "max_strain": round(self.max_strain, 6),
+            "controller": {"ticks": self.statuses, "tick_ms": tick_stats(self.tick_ms),
+                           "qp_ms": tick_stats(self.qp_ms), "infeasible": self.infeasible,
+                           "fallbacks": self.fallbacks},
         }
 
 

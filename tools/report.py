@@ -99,27 +99,16 @@ def load_run(path: str | Path, scenario: str | None = None) -> RunData:
 
 def run_metrics(run: RunData) -> dict:
     """The summary.json safety/convergence fields, from the recorded messages alone."""
-    from common.metrics import tick_stats
     from deploy.supervisor import Books
 
     book = Books(run.scenario, run.hold_s)
     for m in sorted([*run.truth, *run.status, *run.events], key=lambda m: (m.tick, RANK[type(m)], m.seq)):
         book.take(m)  # Books takes each truth tick once and ignores what comes after the end tick
-    st = book.last_status
     return {
         "scenario": run.scenario.name,
         "mode": run.meta.get("mode"),
         "seed": run.scenario.seed,
-        "reached": book.t_reached is not None and st is not None and st.t - book.t_reached >= book.hold,
-        "t_reached": None if book.t_reached is None else round(book.t_reached, 4),
-        "t_end": round(book.t, 4),
-        "final": {"gamma": st.gamma, "e_s": st.e_s, "e_theta": st.e_theta, "e_g": st.e_g_norm,
-                  "P": book.final_P} if st else None,
-        **book.metrics.safety(),
-        "max_strain": round(book.max_strain, 6),
-        "controller": {"ticks": book.statuses, "tick_ms": tick_stats(book.tick_ms),
-                       "qp_ms": tick_stats(book.qp_ms), "infeasible": book.infeasible,
-                       "fallbacks": book.fallbacks},
+        **book.outcome(),
     }
 
 
