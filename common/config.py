@@ -266,20 +266,24 @@ def resolve_scenario_path(name_or_path: str | Path) -> Path:
     return SCENARIO_DIR / f"{name_or_path}.toml"
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    path = resolve_scenario_path(name_or_path)
+def read_toml(path: str | Path, what: str) -> dict:
+    """A TOML file as a dict; ConfigError naming the file for missing, unreadable or bad TOML."""
     src = str(path)
     try:
-        text = path.read_text()
+        text = Path(path).read_text()
     except FileNotFoundError:
-        raise ConfigError(src, "(file)", "no such scenario file") from None
+        raise ConfigError(src, "(file)", f"no such {what} file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(src, "(file)", f"unreadable: {e}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(src, "(file)", f"not valid TOML: {e}") from None
-    return parse_scenario(data, src, default_name=path.stem)
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    path = resolve_scenario_path(name_or_path)
+    return parse_scenario(read_toml(path, "scenario"), str(path), default_name=path.stem)
 
 
 def parse_scenario(data: dict, source: str = "<scenario>", default_name: str = "scenario") -> Scenario:
@@ -481,16 +485,7 @@ def resolve_stack_path(name_or_path: str | Path) -> Path | None:
 
 
 def load_stack(path: str | Path, scenario: str | None = None) -> Stack:
-    src = str(path)
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ConfigError(src, "(file)", "no such stack file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(src, "(file)", f"unreadable: {e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(src, "(file)", f"not valid TOML: {e}") from None
-    return parse_stack(data, src, scenario)
+    return parse_stack(read_toml(path, "stack"), str(path), scenario)
 
 
 def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:

@@ -30,14 +30,13 @@ from __future__ import annotations
 import hashlib
 import math
 import struct
-import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import zenoh
 
-from common.config import ConfigError, _Reader
+from common.config import ConfigError, _Reader, read_toml
 
 PROTECTED = ("admin/faults", "world/truth", "world/events")
 BLOCK = 4096  # Gilbert-Elliott chain restarts every BLOCK seqs (bounded, pure)
@@ -159,16 +158,7 @@ def load_faults(path: str | Path) -> tuple[FaultPolicy, ...]:
         to_tick = 300
     """
     src = str(path)
-    try:
-        text = Path(path).read_text()
-    except FileNotFoundError:
-        raise ConfigError(src, "(file)", "no such faults file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(src, "(file)", f"unreadable: {e}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(src, "(file)", f"not valid TOML: {e}") from None
+    data = read_toml(path, "faults")
     return parse_faults(data, src)
 
 

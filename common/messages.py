@@ -256,7 +256,7 @@ def encode(msg: Message, *, check: bool = True) -> bytes:
     """Message -> JSON bytes. With check, MessageError if a receiver would reject them."""
     try:
         data = _ENCODER.encode(msg)
-    except (TypeError, NotImplementedError, OverflowError) as e:
+    except (TypeError, OverflowError) as e:  # unsupported type (enc_hook), huge int
         raise MessageError(f"cannot encode {type(msg).__name__}: {e}") from None
     if check:
         try:

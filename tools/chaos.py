@@ -203,13 +203,10 @@ def markdown(records: list[dict]) -> str:
 
 
 def _standalone(argv: list[str] | None = None) -> int:
-    """`python -m tools.chaos ...` = `flexform chaos ...` (before the CLI wires it in)."""
-    from tools.cli import _Parser
+    """`python -m tools.chaos ...` = `flexform chaos ...`."""
+    from tools.cli import main
 
-    p = _Parser(prog="flexform")
-    register(p.add_subparsers(dest="command", required=True, parser_class=_Parser))
-    args = p.parse_args(["chaos", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
+    return main(["chaos", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

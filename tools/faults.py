@@ -193,13 +193,10 @@ def _stats(run: Path, service: str) -> dict:
 
 
 def _standalone(argv: list[str] | None = None) -> int:
-    """`python -m tools.faults ...` = `flexform faults ...` (before the CLI wires it in)."""
-    from tools.cli import _Parser
+    """`python -m tools.faults ...` = `flexform faults ...`."""
+    from tools.cli import main
 
-    p = _Parser(prog="flexform")
-    register(p.add_subparsers(dest="command", required=True, parser_class=_Parser))
-    args = p.parse_args(["faults", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
+    return main(["faults", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
