@@ -13,13 +13,37 @@ import logging
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from common.config import ConfigError, Scenario, load_scenario
 
 ENV_RUN_DIR = "FLEXFORM_RUN_DIR"
+ENV_PROFILE = "FLEXFORM_PROFILE"  # a folder: each node writes <service module>-<pid>.prof there
 EXIT_BAD_INPUT = 2
+
+
+def run(main: Callable[[], int], name: str) -> NoReturn:
+    """A service's ``__main__``: exit with main()'s code; under cProfile if FLEXFORM_PROFILE is set.
+
+    ``FLEXFORM_PROFILE=/tmp/prof flexform up paper-s1`` profiles every node of a run;
+    read one with ``python -m pstats /tmp/prof/driver-1234.prof``.
+    """
+    folder = os.environ.get(ENV_PROFILE)
+    if not folder:
+        sys.exit(main())
+    import cProfile
+
+    prof = cProfile.Profile()
+    prof.enable()
+    try:
+        rc = main()
+    finally:
+        prof.disable()
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        prof.dump_stats(Path(folder) / f"{name}-{os.getpid()}.prof")
+    sys.exit(rc)
 
 
 class NodeArgs(argparse.ArgumentParser):
@@ -74,12 +98,13 @@ class StatsFile:
         self.path = Path(run) / "stats" / f"{service}.json" if run else None
         self.period, self.last = period, 0.0
 
-    def write(self, data: dict[str, Any], force: bool = False) -> None:
+    def write(self, build: Callable[[], dict[str, Any]], force: bool = False) -> None:
+        """build() -> the counters; called only when a write is due (it may be costly: percentiles)."""
         now = time.monotonic()
         if self.path is None or (not force and now - self.last < self.period):
             return
         self.last = now
-        data = {**data, "cpu_s": round(time.process_time(), 3), "pid": os.getpid()}
+        data = {**build(), "cpu_s": round(time.process_time(), 3), "pid": os.getpid()}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".tmp")
         tmp.write_text(json.dumps(data))

@@ -170,8 +170,8 @@ def main(argv: list[str] | None = None) -> int:
             for i in range(n):
                 pub_cmd[i].put(Cmd(tick=K, t=t, robot=i, u=U[:, i].tolist(), fallback=d.fallback))
             U_hist[K] = U
-            for k in [k for k in U_hist if k <= K - HISTORY]:
-                del U_hist[k]
+            while (oldest := next(iter(U_hist))) <= K - HISTORY:  # keys in insertion (tick) order
+                del U_hist[oldest]
             ms = (time.perf_counter() - t0) * 1e3
             tick_ms.append(ms)
             pub_status.put(ControllerStatus(
@@ -180,8 +180,8 @@ def main(argv: list[str] | None = None) -> int:
                 qp_ms=d.solve_ms, tick_ms=ms, slack=d.slack, fallback=d.fallback, infeasible=d.infeasible,
                 active=[list(a) for a in d.active[:64]], reached=d.reached, mode=mode))
             done_tick = K
-            stats.write(_stats(ctrl, bus, tick_ms, hops))
-        stats.write(_stats(ctrl, bus, tick_ms, hops), force=True)
+            stats.write(lambda: _stats(ctrl, bus, tick_ms, hops))
+        stats.write(lambda: _stats(ctrl, bus, tick_ms, hops), force=True)
         log.info("event=stop ticks=%d infeasible=%d fallbacks=%d", ctrl.stats["ticks"],
                  ctrl.stats["infeasible"], ctrl.stats["fallbacks"])
     return 0

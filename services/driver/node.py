@@ -54,6 +54,10 @@ def main(argv: list[str] | None = None) -> int:
         chains[stream].update(repr(data).encode())
         checkpoints[stream].append((tick, chains[stream].hexdigest()))
     with Bus(service, args.ns) as bus:
+        def snapshot() -> dict:
+            return {"service": service, **core.stats(), "rejected": dict(bus.rejected), "faults": fault_counts(bus),
+                    "state_to_cmd_ms": percentiles(latency_ms[-20000:]), "hops_ms": hops.summary()}
+
         bus.install_signal_handlers()
         T = bus.topics
         bus.subscribe(T.odom(i), Odom, n_robots=sc.n)
@@ -116,10 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                     if bus.last_tick.get(T.cmd(i), -1) < m.tick:
                         log.warning("event=no_cmd tick=%d controller_alive=%s", m.tick, "controller" in ctrl.alive)
                 actuate(m.tick, m.t)
-            stats.write({"service": service, **core.stats(), "rejected": dict(bus.rejected), "faults": fault_counts(bus),
-                         "state_to_cmd_ms": percentiles(latency_ms[-20000:]), "hops_ms": hops.summary()})
-        stats.write({"service": service, **core.stats(), "rejected": dict(bus.rejected), "faults": fault_counts(bus),
-                     "state_to_cmd_ms": percentiles(latency_ms[-20000:]), "hops_ms": hops.summary(),
-                     "digest": {k: dict(v) for k, v in checkpoints.items()}}, force=True)
+            stats.write(snapshot)
+        stats.write(lambda: {**snapshot(), "digest": {k: dict(v) for k, v in checkpoints.items()}}, force=True)
         log.info("event=stop %s", " ".join(f"{k}={v}" for k, v in core.stats().items()))
     return 0

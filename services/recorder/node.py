@@ -139,13 +139,13 @@ def main(argv: list[str] | None = None) -> int:
                     next_flush = time.monotonic() + args.flush
                     if len(inbox) > BACKLOG_WARN:
                         log.warning("event=backlog queued=%d", len(inbox))
-                    stats.write(stats_data())
+                    stats.write(stats_data)
         finally:
             sub.undeclare()  # before the session closes (else the interpreter hangs at exit)
             drain()
             report = core.finish({"stopped_ns": str(time.time_ns())})
             stream.close()
-        stats.write(stats_data(), force=True)
+        stats.write(stats_data, force=True)
         log.info("event=stop file=%s written=%d channels=%d gaps=%d missing=%d rejected=%d", path,
                  report["written"], len(report["channels"]), report["gaps"], report["missing"],
                  sum(report["rejected"].values()))

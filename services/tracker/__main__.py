@@ -1,5 +1,4 @@
-import sys
-
+from common.node import run
 from services.tracker.node import main
 
-sys.exit(main())
+run(main, "tracker")

@@ -28,6 +28,11 @@ def main(argv: list[str] | None = None) -> int:
     stats = StatsFile(SERVICE)
     hops = Hops()
     with Bus(SERVICE, args.ns) as bus:
+        def snapshot() -> dict:
+            return {"service": SERVICE, "rejected": dict(bus.rejected), "faults": fault_counts(bus),
+                    "detections_rejected": dict(core.rejected), "resets": core.resets, "dropped": core.dropped,
+                    "hops_ms": hops.summary()}
+
         bus.install_signal_handlers()
         bus.subscribe(bus.topics.detections(), Detections)
         pub = bus.publisher(bus.topics.tracks(), Tracks)
@@ -46,10 +51,7 @@ def main(argv: list[str] | None = None) -> int:
                 pub.put(Tracks(tick=m.tick, t=m.t, tracks=[
                     Track(id=tr.id, p=tr.p.tolist(), v=tr.v.tolist(), r=tr.r, cov=tr.cov.ravel().tolist(),
                           age=tr.age) for tr in tracks]))
-            stats.write({"service": SERVICE, "rejected": dict(bus.rejected), "faults": fault_counts(bus),
-                         "detections_rejected": dict(core.rejected), "resets": core.resets, "dropped": core.dropped})
-        stats.write({"service": SERVICE, "rejected": dict(bus.rejected), "faults": fault_counts(bus),
-                     "detections_rejected": dict(core.rejected), "resets": core.resets,
-                     "dropped": core.dropped, "hops_ms": hops.summary()}, force=True)
+            stats.write(snapshot)
+        stats.write(snapshot, force=True)
         log.info("event=stop resets=%d dropped=%d", core.resets, core.dropped)
     return 0

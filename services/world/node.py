@@ -48,6 +48,11 @@ def main(argv: list[str] | None = None) -> int:
     n, dt = sc.n, sc.dt
     stats = StatsFile(SERVICE)
     with Bus(SERVICE, args.ns) as bus:
+        def snapshot() -> dict:
+            return {"service": SERVICE, "tick": world.tick, "t": world.t, "absent_robot_ticks": absent_ticks,
+                    "rejected": dict(bus.rejected), "faults": fault_counts(bus),
+                    "wall_s": time.monotonic() - t_wall0, "late_ticks": late_ticks, "hops_ms": hops.summary()}
+
         bus.install_signal_handlers()
         T = bus.topics
         pub_clock = bus.publisher(T.clock(), Clock)
@@ -139,11 +144,7 @@ def main(argv: list[str] | None = None) -> int:
                                 np.flatnonzero(~present).tolist(), np.flatnonzero(live).tolist())
             absent_ticks += int(np.sum(~present))
             tr = world.step(U.copy(), present)
-            stats.write({"service": SERVICE, "tick": world.tick, "t": world.t,
-                         "absent_robot_ticks": absent_ticks, "rejected": dict(bus.rejected), "faults": fault_counts(bus),
-                         "wall_s": time.monotonic() - t_wall0, "late_ticks": late_ticks})
-        stats.write({"service": SERVICE, "tick": world.tick, "t": world.t, "absent_robot_ticks": absent_ticks,
-                     "rejected": dict(bus.rejected), "faults": fault_counts(bus), "wall_s": time.monotonic() - t_wall0,
-                     "late_ticks": late_ticks, "hops_ms": hops.summary()}, force=True)
+            stats.write(snapshot)
+        stats.write(snapshot, force=True)
         log.info("event=stop tick=%d t=%.3f absent_robot_ticks=%d", world.tick, world.t, absent_ticks)
     return 0
