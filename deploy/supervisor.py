@@ -33,6 +33,8 @@ from tools.sim import SCHEMA_VERSION
 EXIT_OK, EXIT_UNSAFE, EXIT_BAD_INPUT, EXIT_SERVICE_FAILED = 0, 1, 2, 3
 STOP_GRACE_S = 5.0
 
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -100,6 +102,8 @@ class Supervisor:
                     "FLEXFORM_ZENOH_PROFILE": stack.zenoh_profile, "FLEXFORM_RUN_DIR": str(run_dir),
                     "FLEXFORM_SEED": str(self.seed), "FLEXFORM_MODE": "realtime" if realtime else "lockstep",
                     "FLEXFORM_STACK_FILE": str(Path(stack.source).resolve()), "PYTHONUNBUFFERED": "1"}
+        for var in BLAS_THREAD_VARS:  # each node does small linear algebra on 2 cores: BLAS worker
+            self.env.setdefault(var, "1")  # threads only spin and steal CPU from the other nodes
         self.env.pop("FLEXFORM_FAULTS", None)  # only --faults decides, never a stray environment
         if faults is not None:
             self.env["FLEXFORM_FAULTS"] = str(Path(faults).resolve())
