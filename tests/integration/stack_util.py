@@ -105,3 +105,95 @@ def run_up(*args: str, out: Path, ns: str, timeout: float = 240) -> tuple[int, d
     finally:
         up.close()
     return rc, s, up
+
+
+class Observer:
+    """Ground truth and actuation of a running stack, recorded per tick from a side Bus thread.
+
+    ``P[tick]``: robot positions (N x 2) from world/truth; ``acting[tick]``: {robot: braking}
+    for each robot/actuation that reached the world's key for that tick (a missing robot had
+    no driver). Stop with ``close()``; ``stop_tick`` ends recording early.
+    """
+
+    def __init__(self, up: Up, n: int, stop_tick: int | None = None):
+        import threading
+
+        from common.bus import Bus
+        from common.messages import Actuation, Cmd, Truth
+
+        self.cmds: dict[int, set[int]] = {}
+        self.P: dict[int, object] = {}
+        self.acting: dict[int, dict[int, bool]] = {}
+        self.n, self.stop_tick = n, stop_tick
+        self._bus = Bus("observer", up.ns, connect=[f"tcp/127.0.0.1:{up.port()}"], fault_layer=False)
+        self._truth = self._bus.subscribe(self._bus.topics.truth(), Truth, n_robots=n)
+        self._act = self._bus.subscribe(self._bus.topics.actuation(), Actuation, n_robots=n)
+        self._cmd = self._bus.subscribe(self._bus.topics.cmd(), Cmd, n_robots=n)
+        self._bus.announce()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import numpy as np
+
+        from common.messages import Cmd, Truth
+
+        while not self._bus.stopping:
+            for _, m in self._bus.recv(timeout=0.2):
+                if isinstance(m, Truth):
+                    self.P[m.tick] = np.array(m.robots)
+                elif isinstance(m, Cmd):
+                    self.cmds.setdefault(m.tick, set()).add(m.robot)
+                else:
+                    self.acting.setdefault(m.tick, {})[m.robot] = m.braking
+            if self.stop_tick is not None and max(self.P, default=-1) >= self.stop_tick:
+                break
+
+    def close(self) -> None:
+        self._bus.request_stop()
+        self._thread.join(10)
+        self._bus.close()
+
+
+def braking_stretches(obs: Observer, robot: int, first: int, last: int) -> list[tuple[int, int]]:
+    """Maximal [a, b] tick ranges in [first, last] in which robot had no fresh command:
+    its driver was gone (no actuation) or its driver's watchdog was braking."""
+    out, start = [], None
+    for k in range(first, last + 1):
+        without = obs.acting.get(k, {}).get(robot, True)  # missing = no driver = the world brakes
+        if without and start is None:
+            start = k
+        elif not without and start is not None:
+            out.append((start, k - 1))
+            start = None
+    if start is not None:
+        out.append((start, last))
+    return out
+
+
+def check_braking(obs: Observer, robot: int, a: int, b: int, alpha: float, dt: float) -> dict:
+    """Robot without fresh commands over ticks [a, b]: it must brake from tick a on and, if the
+    stretch is long enough, come to rest within its braking distance. Returns the figures;
+    AssertionError says what failed."""
+    import numpy as np
+
+    from common.braking import braking_distance
+
+    P = obs.P
+    assert all(k in P for k in range(a - 1, b + 2)), f"observer missed ticks in {a - 1}..{b + 1}"
+    vel = {k: (P[k + 1][robot] - P[k][robot]) / dt for k in range(a - 1, b + 1)}
+    v0 = float(np.hypot(*vel[a - 1]))  # speed when the commands stopped
+    allowed = float(braking_distance(vel[a - 1], alpha, norm=True)) + v0 * dt + 0.01
+    t_stop = int(np.ceil(v0 / (alpha * dt))) + 2  # ticks a limit brake needs, plus the ZOH landing
+    travelled, rest = 0.0, None
+    for k in range(a, b + 1):
+        travelled += float(np.hypot(*(P[k + 1][robot] - P[k][robot])))
+        if rest is None and np.hypot(*vel[k]) < 1e-3:
+            rest = k
+            break
+    figures = {"robot": robot, "ticks": (a, b), "v0": v0, "travelled": travelled, "allowed": allowed,
+               "rest_tick": rest}
+    assert travelled <= allowed, f"robot {robot} travelled {travelled:.3f} m > braking distance {allowed:.3f} m: {figures}"
+    if b - a >= t_stop:
+        assert rest is not None and rest - a <= t_stop, f"robot {robot} not at rest within {t_stop} ticks: {figures}"
+    return figures

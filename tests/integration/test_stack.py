@@ -12,10 +12,19 @@ import numpy as np
 import pytest
 
 from common.bus import Bus
+from common.config import load_scenario
 from common.formation import target_configuration
 from common.messages import Target
 
-from .stack_util import Up, alive, run_up, scenario_variant
+from .stack_util import (
+    Observer,
+    Up,
+    alive,
+    braking_stretches,
+    check_braking,
+    run_up,
+    scenario_variant,
+)
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -67,9 +76,12 @@ def test_realtime_keeps_wall_clock_pace(tmp_path):
 
 @pytest.mark.parametrize("victim", ["driver-2", "controller", "tracker"])
 def test_kill_9_mid_run(tmp_path, victim):
-    """kill -9 at about t = 5 s: no contact, the supervisor restarts it, the target is reached."""
+    """kill -9 at about t = 5 s: no contact, every robot left without fresh commands brakes to
+    rest within its braking distance, the supervisor restarts the process, the target is reached."""
     up = Up("paper-s1", out=tmp_path / "run", ns=f"t-kill-{victim}")
+    obs = None
     try:
+        obs = Observer(up, n=4)
         up.wait_log(r"event=ready service=controller", 60)
         stats = tmp_path / "run" / "stats" / "world.json"
         deadline = time.monotonic() + 120
@@ -80,15 +92,33 @@ def test_kill_9_mid_run(tmp_path, victim):
             except (OSError, ValueError, KeyError):
                 pass
             time.sleep(0.05)
+        k_kill = max(obs.P)
         os.kill(up.pid(victim), signal.SIGKILL)
         up.wait_log(rf"event=restart service={victim} pid=(\d+)", 30)
         rc, s = up.wait(300)
     finally:
+        if obs is not None:
+            obs.close()
         up.close()
     assert s["stack"]["services"][victim]["restarts"] == 1
     assert not any(s["contacts"].values()) and s["reached"], s
+    sc = load_scenario("paper-s1")
+    last = min(max(obs.P) - 1, round(s["t_end"] / sc.dt))  # then the stack stops, controller first
+    stretches = {i: [(a, b) for a, b in braking_stretches(obs, i, k_kill, last)] for i in range(4)}
+    figures = [check_braking(obs, i, a, b, float(sc.alpha[i]), sc.dt) for i in range(4) for a, b in stretches[i]]
+    print(victim, "braking:", figures)
     if victim == "driver-2":
         assert s["stack"]["absent_robot_ticks"] > 0  # robot 2 braked on its own while its driver was gone
+        a, b = stretches[2][0]  # the world braked it from the first tick without its driver
+        assert b - a > 20 and a <= k_kill + 50, (stretches, figures)
+    elif victim == "controller":
+        gap = [k for k in range(k_kill, last) if len(obs.cmds.get(k, ())) < 4]
+        assert gap, "no tick without commands after the controller was killed"
+        for i in range(4):  # every watchdog took over within cmd_timeout (6) ticks of the last command
+            a, b = next((a, b) for a, b in stretches[i] if b >= gap[0])
+            assert a <= gap[0] + 6 and b - a > 20, (i, gap[0], stretches[i], figures)
+    else:  # the tracker: the controller keeps commanding with inflated obstacle radii
+        assert not any(b - a > 6 for i in range(4) for a, b in stretches[i]), stretches
 
 
 def test_ctrl_c_stops_every_child(tmp_path):
