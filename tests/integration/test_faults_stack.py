@@ -10,6 +10,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -18,7 +20,7 @@ import pytest
 from common.bus import Bus
 from common.messages import Truth
 
-from .stack_util import Up, run_up, scenario_variant
+from .stack_util import ROOT, Up, run_up, scenario_variant
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -97,3 +99,40 @@ def test_command_outage_brakes_the_robots_then_the_run_recovers(tmp_path):
     for i in range(4):
         st = json.loads((tmp_path / "run" / "stats" / f"driver-{i}.json").read_text())
         assert st["braking_ticks"] >= 90, st  # the watchdog, not the controller, stopped it
+
+
+def test_realtime_jitter_and_drop_then_a_live_policy_change(tmp_path):
+    """Realtime, 20 ms +- 10 ms delay and 5 % drop on state and commands: no contact, reached;
+    `flexform faults set` mid-run changes the running stack's policy and the summary counts it."""
+    faults = tmp_path / "rt.toml"
+    faults.write_text("".join(f'[[fault]]\nkey = "robot/*/{k}"\ndrop = 0.05\ndelay = 20\njitter = 10\n\n'
+                              for k in ("state", "cmd")))
+    run = tmp_path / "run"
+    up = Up("paper-s1", "--realtime", "--faults", str(faults), out=run, ns="t-rtfaults")
+    try:
+        up.wait_log(r"event=ready service=controller", 60)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # mid-run: sim time 10 s
+            try:
+                if json.loads((run / "stats" / "world.json").read_text())["t"] >= 10.0:
+                    break
+            except (OSError, ValueError, KeyError):
+                pass
+            time.sleep(0.1)
+        cli = subprocess.run([sys.executable, "-m", "tools.cli", "faults", "set", "obstacles/tracks", "drop=0.3",
+                              "--run", str(run)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert cli.returncode == 0, cli.stderr
+        rc, s = up.wait(300)
+    finally:
+        up.close()
+    assert s["mode"] == "realtime" and s["reached"], s
+    assert not any(s["contacts"].values()), s["contacts"]
+    per_key = s["faults"]["per_key"]
+    ticks = round(s["t_end"] / 0.01)
+    for i in range(4):
+        for kind in ("state", "cmd"):
+            c = per_key[f"robot/{i}/{kind}"]
+            assert 0.02 * ticks < c["dropped"] < 0.08 * ticks, (i, kind, c, ticks)  # 5 % of what crossed
+            assert c["delayed"] > 0.8 * ticks, (i, kind, c, ticks)  # every delivered one waited 10-30 ms
+    tracks = per_key["obstacles/tracks"]  # set at t = 10 s: ~30 % of the remaining ticks
+    assert 0.15 * (ticks - 1000) < tracks["dropped"] < 0.45 * (ticks - 1000), (tracks, ticks)
