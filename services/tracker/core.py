@@ -14,9 +14,13 @@ expects (NIS > `maneuver_gate`) means the obstacle changed velocity: the track
 restarts from that detection, keeping its velocity only as a loose prior, so a
 filter tuned quiet for constant velocity still follows a path corner.
 
-All tracks share the filter time, so prediction and correction run on stacked
-(n, 4) states and (n, 4, 4) covariances; covariance updates use the Joseph form
-and are symmetrised.
+F, Q, H, R and P0 all act on x and y alike and never couple them, so the 4x4
+covariance stays kron([[a, b], [b, c]], I2): both axes share one 2x2 covariance
+over (position, velocity), and the gain is K = [k1, k2] per axis. Each track
+keeps its four state numbers and (a, b, c) as plain floats and is stepped in
+closed form: with the one to three obstacles of a scenario, per-call numpy
+overhead would cost several times the arithmetic. The measurement update uses
+the Joseph form, written out for the 2x2 block.
 """
 
 from __future__ import annotations
@@ -27,8 +31,6 @@ from dataclasses import dataclass
 from numbers import Integral
 
 import numpy as np
-
-_H = np.hstack([np.eye(2), np.zeros((2, 2))])  # position is measured
 
 
 @dataclass(frozen=True)
@@ -42,6 +44,23 @@ class Track:
     cov: np.ndarray  # (4, 4) covariance over x, y, vx, vy
     age: float  # seconds since the last detection (0 when seen this tick)
     hits: int  # detections used so far
+
+
+@dataclass(slots=True, eq=False)
+class _Filter:
+    """One obstacle's filter: state [x, y, vx, vy], per-axis covariance [[a, b], [b, c]]."""
+
+    x: float
+    y: float
+    vx: float
+    vy: float
+    a: float  # var(position), each axis
+    b: float  # cov(position, velocity), each axis
+    c: float  # var(velocity), each axis
+    t_seen: float
+    r_sum: float = 0.0
+    r_n: int = 0
+    hits: int = 0
 
 
 class TrackerCore:
@@ -59,19 +78,17 @@ class TrackerCore:
         # Quiet by default (q = 2e-4 m^2/s^3): at sigma 0.02 m and 33 Hz the steady
         # velocity error is ~0.01 m/s (q = 0.5 gives ~0.2); the gate handles corners.
         self.q = float(accel_psd)
-        self.R = np.eye(2) * sigma_meas**2
-        self.P0 = np.diag([sigma_meas**2] * 2 + [sigma_v0**2] * 2)
+        self.r_meas = float(sigma_meas) ** 2  # R = r_meas I2
+        self.a0, self.c0 = self.r_meas, float(sigma_v0) ** 2  # P0 = diag(a0, a0, c0, c0)
         self.drop_after, self.r_default = float(drop_after), float(r_default)
         self.gate = float(maneuver_gate)  # chi2(2) exceeds 27.6 with p = 1e-6
+        # Tolerance for float tick times (ages are differences of sums of dt).
+        self._drop_age = self.drop_after - 1e-6 * self.dt
+        self._h = math.nan  # step of the cached Q entries; the tick is constant in practice
+        self._Q = (0.0, 0.0, 0.0)
 
         self.t: float | None = None
-        self.ids: list[int] = []
-        self.X = np.zeros((0, 4))
-        self.P = np.zeros((0, 4, 4))
-        self.t_seen = np.zeros(0)
-        self.r_sum = np.zeros(0)
-        self.r_n = np.zeros(0, dtype=int)
-        self.hits = np.zeros(0, dtype=int)
+        self._filters: dict[int, _Filter] = {}  # by id, kept in id order
 
         self.rejected: Counter[str] = Counter()  # detections / updates ignored, by reason
         self.resets = 0  # maneuver restarts
@@ -79,49 +96,49 @@ class TrackerCore:
 
     # ------------------------------------------------------------------ model
 
-    def _FQ(self, h: float) -> tuple[np.ndarray, np.ndarray]:
-        """Transition and process noise for a step of h seconds (CV, white acceleration)."""
-        I2 = np.eye(2)
-        F = np.block([[I2, h * I2], [np.zeros((2, 2)), I2]])
-        Q = self.q * np.block([[h**3 / 3 * I2, h**2 / 2 * I2], [h**2 / 2 * I2, h * I2]])
-        return F, Q
-
     def _predict(self, h: float) -> None:
-        if h <= 0 or not self.ids:
+        """x <- F x, P <- F P F^T + Q over h seconds; F = [[1, h], [0, 1]] per axis."""
+        if h <= 0 or not self._filters:
             return
-        F, Q = self._FQ(h)
-        self.X = self.X @ F.T
-        P = F @ self.P @ F.T + Q
-        self.P = 0.5 * (P + P.transpose(0, 2, 1))
+        if h != self._h:  # Q = q [[h^3/3, h^2/2], [h^2/2, h]] per axis (white acceleration)
+            self._h, self._Q = h, (self.q * (h**3 / 3), self.q * (h**2 / 2), self.q * h)
+        q_a, q_b, q_c = self._Q
+        for f in self._filters.values():
+            f.x += h * f.vx
+            f.y += h * f.vy
+            b = f.b + h * f.c  # (F P)[0, 1]
+            f.a = f.a + h * f.b + h * b + q_a
+            f.b = b + q_b
+            f.c += q_c
 
-    def _correct(self, idx: np.ndarray, Z: np.ndarray) -> None:
-        """Measurement update of tracks idx with positions Z (m, 2); Joseph form."""
-        P = self.P[idx]
-        y = Z - self.X[idx, :2]
-        S = P[:, :2, :2] + self.R
-        nis = np.einsum("ni,ni->n", y, np.linalg.solve(S, y[..., None])[..., 0])
-        jump = nis > self.gate
-        if np.any(jump):
+    def _correct(self, f: _Filter, zx: float, zy: float) -> None:
+        """Measurement update with position (zx, zy): S = (a + r) I2, so NIS and K are scalar."""
+        r = self.r_meas
+        s = f.a + r
+        ex, ey = zx - f.x, zy - f.y
+        if (ex * ex + ey * ey) / s > self.gate:
             # Restart from the detection; the old velocity stays as the mean of a loose prior.
-            j = idx[jump]
-            self.X[j, :2] = Z[jump]
-            self.P[j] = self.P0
-            self.resets += int(jump.sum())
-        keep = ~jump
-        idx, P, y, S = idx[keep], P[keep], y[keep], S[keep]
-        if idx.size == 0:
+            f.x, f.y, f.a, f.b, f.c = zx, zy, self.a0, 0.0, self.c0
+            self.resets += 1
             return
-        PHt = P[:, :, :2]  # P H^T
-        K = np.linalg.solve(S, PHt.transpose(0, 2, 1)).transpose(0, 2, 1)  # (m, 4, 2); S symmetric
-        self.X[idx] += (K @ y[..., None])[..., 0]
-        IKH = np.eye(4) - K @ _H
-        P = IKH @ P @ IKH.transpose(0, 2, 1) + K @ self.R @ K.transpose(0, 2, 1)
-        self.P[idx] = 0.5 * (P + P.transpose(0, 2, 1))
+        a, b, c = f.a, f.b, f.c
+        k1, k2 = a / s, b / s  # K = P H^T S^-1
+        f.x += k1 * ex
+        f.y += k1 * ey
+        f.vx += k2 * ex
+        f.vy += k2 * ey
+        # Joseph form P <- (I - KH) P (I - KH)^T + K R K^T with I - KH = [[u, 0], [-k2, 1]];
+        # (I - KH) P = [[u a, u b], [w, c - k2 b]].
+        u = 1.0 - k1
+        w = b - k2 * a
+        f.a = u * a * u + k1 * r * k1
+        f.b = u * w + k1 * r * k2
+        f.c = c - k2 * b - w * k2 + k2 * r * k2
 
     # ------------------------------------------------------------------ input
 
-    def _clean(self, detections) -> list[tuple[int, np.ndarray, float]]:
-        """Valid detections as (id, p, r); r = nan when none was given. Counts the rest."""
+    def _clean(self, detections) -> list[tuple[int, float, float, float]]:
+        """Valid detections as (id, x, y, r); r = nan when none was given. Counts the rest."""
         out = []
         for d in detections:
             try:
@@ -129,7 +146,7 @@ class TrackerCore:
             except (TypeError, ValueError):
                 self.rejected["bad_shape"] += 1
                 continue
-            if isinstance(oid, bool) or not isinstance(oid, Integral):
+            if type(oid) is not int and (isinstance(oid, bool) or not isinstance(oid, Integral)):
                 self.rejected["bad_id"] += 1
                 continue
             given = r is not None
@@ -141,12 +158,14 @@ class TrackerCore:
                 continue
             if p.shape != (2,):
                 self.rejected["bad_shape"] += 1
-            elif not (np.all(np.isfinite(p)) and (math.isfinite(r) or not given)):
+                continue
+            x, y = p.tolist()
+            if not (math.isfinite(x) and math.isfinite(y) and (math.isfinite(r) or not given)):
                 self.rejected["non_finite"] += 1
             elif given and r <= 0:
                 self.rejected["bad_radius"] += 1
             else:
-                out.append((int(oid), p.copy(), r))
+                out.append((int(oid), x, y, r))
         return out
 
     def update(self, t: float, detections) -> list[Track]:
@@ -158,69 +177,49 @@ class TrackerCore:
         if not math.isfinite(t):
             self.rejected["bad_time"] += 1
             return self.tracks()
+        t = float(t)
         if self.t is not None and t < self.t:
             self.rejected["late_update"] += 1
             return self.tracks()
         if self.t is not None:
             self._predict(t - self.t)
-        self.t = float(t)
+        self.t = t
 
         # Several detections of one id in a tick are applied one after another
-        # (independent measurements at the same time): round k holds each id's k-th.
-        rounds: list[dict[int, tuple[np.ndarray, float]]] = []
-        for oid, p, r in self._clean(detections):
-            k = sum(oid in rd for rd in rounds)
-            if k == len(rounds):
-                rounds.append({})
-            rounds[k][oid] = (p, r)
-        for rd in rounds:
-            self._apply(rd)
+        # (independent measurements at the same time).
+        filters, born = self._filters, False
+        for oid, x, y, r in self._clean(detections):
+            f = filters.get(oid)
+            if f is None:
+                f = filters[oid] = _Filter(x, y, 0.0, 0.0, self.a0, 0.0, self.c0, t)
+                born = True
+            else:
+                self._correct(f, x, y)
+            if not math.isnan(r):  # a radius was given
+                f.r_sum += r
+                f.r_n += 1
+            f.hits += 1
+            f.t_seen = t
+        if born:
+            self._filters = dict(sorted(filters.items()))
         self._drop()
         return self.tracks()
 
-    def _apply(self, dets: dict[int, tuple[np.ndarray, float]]) -> None:
-        pos = {oid: k for k, oid in enumerate(self.ids)}
-        new = [oid for oid in dets if oid not in pos]
-        if new:
-            m = len(new)
-            self.ids += new
-            self.X = np.vstack([self.X, np.hstack([[dets[o][0] for o in new], np.zeros((m, 2))])])
-            self.P = np.concatenate([self.P, np.repeat(self.P0[None], m, axis=0)])
-            self.t_seen = np.concatenate([self.t_seen, np.full(m, self.t)])
-            self.r_sum = np.concatenate([self.r_sum, np.zeros(m)])
-            self.r_n = np.concatenate([self.r_n, np.zeros(m, dtype=int)])
-            self.hits = np.concatenate([self.hits, np.zeros(m, dtype=int)])
-        old = [oid for oid in dets if oid in pos]
-        if old:
-            idx = np.array([pos[o] for o in old])
-            self._correct(idx, np.array([dets[o][0] for o in old]))
-        idx = np.array([self.ids.index(o) for o in dets])
-        r = np.array([dets[o][1] for o in dets])
-        has_r = ~np.isnan(r)
-        np.add.at(self.r_sum, idx[has_r], r[has_r])
-        np.add.at(self.r_n, idx[has_r], 1)
-        self.hits[idx] += 1
-        self.t_seen[idx] = self.t
-
     def _drop(self) -> None:
-        # Tolerance for float tick times (ages are differences of sums of dt).
-        gone = (self.t - self.t_seen) >= self.drop_after - 1e-6 * self.dt
-        if not np.any(gone):
-            return
-        keep = ~gone
-        self.dropped += int(gone.sum())
-        self.ids = [oid for oid, k in zip(self.ids, keep, strict=True) if k]
-        self.X, self.P, self.t_seen = self.X[keep], self.P[keep], self.t_seen[keep]
-        self.r_sum, self.r_n, self.hits = self.r_sum[keep], self.r_n[keep], self.hits[keep]
+        gone = [oid for oid, f in self._filters.items() if self.t - f.t_seen >= self._drop_age]
+        for oid in gone:
+            del self._filters[oid]
+        self.dropped += len(gone)
 
     # ------------------------------------------------------------------ output
 
     def tracks(self) -> list[Track]:
-        """The live tracks at the filter time, sorted by id (copies)."""
+        """The live tracks at the filter time, sorted by id (fresh arrays)."""
         out = []
-        for k in sorted(range(len(self.ids)), key=lambda k: self.ids[k]):
-            r = self.r_sum[k] / self.r_n[k] if self.r_n[k] else self.r_default
-            out.append(Track(id=self.ids[k], p=self.X[k, :2].copy(), v=self.X[k, 2:].copy(),
-                             r=float(r), cov=self.P[k].copy(), age=float(self.t - self.t_seen[k]),
-                             hits=int(self.hits[k])))
+        for oid, f in self._filters.items():
+            a, b, c = f.a, f.b, f.c
+            cov = np.array([a, 0.0, b, 0.0, 0.0, a, 0.0, b, b, 0.0, c, 0.0, 0.0, b, 0.0, c]).reshape(4, 4)
+            out.append(Track(id=oid, p=np.array([f.x, f.y]), v=np.array([f.vx, f.vy]),
+                             r=f.r_sum / f.r_n if f.r_n else self.r_default, cov=cov,
+                             age=self.t - f.t_seen, hits=f.hits))
         return out

@@ -146,11 +146,15 @@ def test_track_unseen_for_drop_after_is_dropped():
 
 def test_every_tick_publishes_predicted_tracks_without_detections():
     tr = TrackerCore(0.01)
-    tr.update(0.0, [(1, np.array([0.0, 0.0]), 0.5)])
-    tr.X[0, 2:] = [1.0, -2.0]  # pretend it had converged to this velocity
-    (tk,) = tr.update(0.1, [])
-    np.testing.assert_allclose(tk.p, [0.1, -0.2])
-    assert tk.age == pytest.approx(0.1)
+    truth = constant_velocity([0.0, 0.0], [1.0, -2.0])
+    for k in range(101):  # noise-free detections for 1 s: the velocity has converged
+        (seen,) = tr.update(k * 0.01, [(1, truth(k * 0.01)[0], 0.5)])
+    np.testing.assert_allclose(seen.v, [1.0, -2.0], atol=0.05)
+    (tk,) = tr.update(1.1, [])
+    np.testing.assert_allclose(tk.p, seen.p + 0.1 * seen.v, rtol=0, atol=1e-12)  # coasts on its velocity
+    np.testing.assert_array_equal(tk.v, seen.v)
+    assert tk.age == pytest.approx(0.1) and tk.hits == seen.hits
+    assert tk.cov[0, 0] > seen.cov[0, 0]
 
 
 # ---------------------------------------------------------------- radius and bad input
@@ -233,6 +237,33 @@ def test_covariance_stays_symmetric_positive_definite_when_badly_conditioned():
         for _, _, _, (tk,) in run(tr, 0.01, 2.0, truth, 1e-8, rng):
             assert_spd(tk.cov)
         assert np.linalg.norm(tk.v - [30.0, -20.0]) < 1e-3
+
+
+def test_covariance_matches_a_textbook_filter_and_shrinks_on_a_static_obstacle():
+    # Predict-only and correct-only calls at the same t expose both halves of each step;
+    # each must match a plain numpy Kalman filter, and a correction never adds uncertainty.
+    dt, sigma, q, sigma_v0 = 0.01, 0.02, 2e-4, 2.0
+    tr = TrackerCore(dt, sigma_meas=sigma, accel_psd=q, sigma_v0=sigma_v0)
+    F = np.eye(4) + np.kron([[0.0, dt], [0.0, 0.0]], np.eye(2))
+    Q = q * np.kron([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]], np.eye(2))
+    H, R = np.eye(2, 4), sigma**2 * np.eye(2)
+    P = np.diag([sigma**2] * 2 + [sigma_v0**2] * 2)
+    rng = np.random.default_rng(7)
+    (tk,) = tr.update(0.0, [(1, rng.normal(0.0, sigma, 2), 0.5)])
+    np.testing.assert_array_equal(tk.cov, P)
+    first = tk.cov
+    for k in range(1, 300):
+        (pred,) = tr.update(k * dt, [])
+        (post,) = tr.update(k * dt, [(1, rng.normal(0.0, sigma, 2), 0.5)])
+        P = F @ P @ F.T + Q
+        np.testing.assert_allclose(pred.cov, P, rtol=1e-9, atol=1e-15)
+        K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+        P = (np.eye(4) - K @ H) @ P
+        np.testing.assert_allclose(post.cov, P, rtol=1e-8, atol=1e-15)
+        assert_spd(post.cov)
+        assert np.linalg.eigvalsh(pred.cov - post.cov).min() > -1e-15
+    assert post.cov[0, 0] < 0.1 * first[0, 0] and post.cov[2, 2] < 1e-4 * first[2, 2]
+    assert post.hits == 300 and tr.resets == 0
 
 
 @pytest.mark.parametrize("kw", [dict(sigma_meas=0.0), dict(accel_psd=-1.0), dict(drop_after=math.nan),
