@@ -470,6 +470,7 @@ class Stack:
     zenoh_profile: str = "local"
     readiness_timeout: float = 60.0
     hold_reached_s: float = 1.0  # a run ends once the target is reached and held this long (sim time)
+    stall_timeout_s: float = 60.0  # wall s without a new tick before a started run counts as failed
 
 
 def resolve_stack_path(name_or_path: str | Path) -> Path | None:
@@ -501,6 +502,7 @@ def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
         raise r.fail("zenoh_profile", f"expected a profile name in deploy/zenoh/, got {profile!r}")
     ready = r.num("readiness_timeout", 60.0, lo=0.0, lo_open=True)
     hold = r.num("hold_reached_s", 1.0, lo=0.0)
+    stall = r.num("stall_timeout_s", 60.0, lo=0.0, lo_open=True)
     procs = r.get("process")
     if not isinstance(procs, list) or not procs:
         raise r.fail("process", "expected at least one [[process]] table")
@@ -537,4 +539,4 @@ def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
     if not any(sp.name == "world" for sp in specs):
         raise r.fail("process", "expected a [[process]] named \"world\" (the plant and the clock)")
     return Stack(name=name, source=source, scenario=sc, processes=tuple(specs), zenoh_profile=profile,
-                 readiness_timeout=ready, hold_reached_s=hold)
+                 readiness_timeout=ready, hold_reached_s=hold, stall_timeout_s=stall)

@@ -147,6 +147,7 @@ class Supervisor:
                     for _, m in bus.recv(timeout=0.1):
                         book.take(m)
                     self._watch_children()
+                    self._watch_progress(book)
                     if time.monotonic() - last_line > 0.5:
                         last_line = time.monotonic()
                         self._status_line(book)
@@ -185,6 +186,18 @@ class Supervisor:
                 time.sleep(0.02)
             self.say(f"event=ready service={c.name} pid={c.proc.pid}")
         return True
+
+    def _watch_progress(self, book: Books) -> None:
+        """A started run whose clock stopped (every service alive, no tick for stall_timeout_s
+        of wall time: a lost link, a stuck node) fails instead of waiting forever."""
+        if book.first_wall is None or self.failed:
+            return
+        idle = time.monotonic() - book.last_wall
+        if idle > self.stack.stall_timeout_s:
+            self.failed = "stalled"
+            self.say(f"event=stalled tick={book.last_tick} idle_s={idle:.1f}")
+            sys.stderr.write(f"\nflexform: no new tick for {idle:.0f} s (stall_timeout_s) after tick "
+                             f"{book.last_tick}; see the logs in {self.run_dir / 'logs'}\n")
 
     def _watch_children(self) -> None:
         now = time.monotonic()

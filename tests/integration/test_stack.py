@@ -17,6 +17,7 @@ from common.formation import target_configuration
 from common.messages import Target
 
 from .stack_util import (
+    ROOT,
     Observer,
     Up,
     alive,
@@ -158,3 +159,23 @@ def test_live_target_change(tmp_path):
     assert s["reached"], s
     P = np.array(s["final"]["P"]).T
     assert np.allclose(P, target_configuration(new_P_d, 1.0, 0.0), atol=0.1)
+
+
+def test_a_stalled_run_fails_instead_of_hanging(tmp_path):
+    """SIGSTOP the world mid-run: the clock stops, the supervisor says so after stall_timeout_s,
+    stops everything (SIGKILL reaches a stopped process) and exits 3."""
+    text = (ROOT / "deploy" / "stacks" / "default.toml").read_text()
+    stack = tmp_path / "stall.toml"
+    stack.write_text(re.sub(r"(?m)^stall_timeout_s = .*$", "stall_timeout_s = 3.0", text))
+    up = Up(str(stack), "--no-record", out=tmp_path / "run", ns="t-stall")
+    try:
+        up.wait_log(r"event=ready service=controller", 60)
+        time.sleep(2.0)
+        pids = up.child_pids()
+        os.kill(up.pid("world"), signal.SIGSTOP)
+        rc, s = up.wait(60)
+        assert not any(alive(p) for p in pids)
+    finally:
+        up.close()
+    assert rc == 3 and s["failed_service"] == "stalled" and not s["reached"], s
+    assert re.search(r"event=stalled tick=\d+ idle_s=3\.\d", up.log())
