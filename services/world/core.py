@@ -4,8 +4,10 @@ Inputs: per control tick the actuation U (2 x N) and which drivers were present.
 Outputs: ground truth (`Truth`), odometry, obstacle detections, the sheet state.
 
 One control tick of scenario.dt runs as dt / 1 ms physics substeps (explicit springs need
-them, see sheet.stability_number). Spring forces are computed in numpy and written to every
-body in one batch call per substep: a Python loop over bodies costs more than the physics.
+them, see sheet.stability_number). Each substep reads every body in one batch call, computes
+the sheet's forces in numpy (sheet.SheetForces) and writes them in one batch call: a Python
+loop over bodies costs more than the physics. Obstacle states come from the scenario once per
+tick; inside a tick only moving obstacles are touched.
 """
 
 from __future__ import annotations
@@ -19,11 +21,11 @@ import pymunk.batch as pb
 from common.config import ConfigError, Scenario
 
 from .sheet import (
+    SheetForces,
     SheetModel,
     build_sheet,
-    sag_forces,
     sheet_obstacle_hits,
-    spring_forces,
+    spring_lengths,
     stability_number,
     strains,
 )
@@ -34,6 +36,8 @@ CAT_ROBOT, CAT_SHEET, CAT_OBSTACLE = 0b001, 0b010, 0b100
 
 _F = pb.BodyFields
 _READ = _F.POSITION | _F.VELOCITY
+_READ_IDS = _READ | _F.BODY_ID
+_FORCE = _F.FORCE  # enum members are descriptors: look them up once, not per substep
 
 
 @dataclass(frozen=True)
@@ -74,6 +78,7 @@ class World:
         self.substeps = max(1, round(sc.dt / substep))
         self.h = sc.dt / self.substeps
         self.alpha = np.asarray(sc.alpha, float)
+        self._noise_scale = sc.noise * self.alpha
         self.tick = 0
         # Separate streams: the sensors' draws never shift the actuation noise and back.
         act, sense = np.random.SeedSequence(sc.seed if seed is None else seed).spawn(2)
@@ -90,8 +95,14 @@ class World:
         space.gravity = (0.0, 0.0)  # top view
         space.collision_slop = COLLISION_SLOP
         self._robots = [self._add_robot(p) for p in sc.start.T]
-        self._obstacles = [self._add_obstacle(o.state(0.0), o.radius) for o in sc.obstacles]
+        # Obstacle states at the current tick: set on the bodies, detected, and the start of
+        # the next tick's substep path (one scenario state() call per obstacle and tick).
+        self._obstacle_states = [o.state(0.0) for o in sc.obstacles]
+        self._obstacles = [self._add_obstacle(st, o.radius)
+                           for st, o in zip(self._obstacle_states, sc.obstacles, strict=True)]
+        self._C = _centres(self._obstacle_states)
         self._radii = np.array([o.radius for o in sc.obstacles]).reshape(-1)
+        self._touch = self._radii + sc.d_r / 2  # robot-obstacle contact distance
         held = set(self.sheet.grasp.tolist())
         free = [k for k in range(self.sheet.n_particles) if k not in held]
         particles = {k: self._add_particle(self.sheet.X0[k]) for k in free}
@@ -100,6 +111,7 @@ class World:
         self._buf = pb.Buffer()
         pb.get_space_bodies(space, _F.BODY_ID, self._buf)
         self._ids = np.frombuffer(self._buf.int_buf(), np.uintp).copy()
+        self._ids_bytes = self._ids.tobytes()
         row_of = {bid: r for r, bid in enumerate(self._ids)}
         self._rows = len(row_of)
         self._robot_rows = np.array([row_of[b.id] for b in self._robots], dtype=np.intp)
@@ -107,18 +119,23 @@ class World:
         self._particle_rows[self.sheet.grasp] = self._robot_rows
         for k, body in particles.items():
             self._particle_rows[k] = row_of[body.id]
-        self._ea = self._particle_rows[self.sheet.edges[:, 0]]
-        self._eb = self._particle_rows[self.sheet.edges[:, 1]]
-        # Read records are [x, y, vx, vy]: viewed as complex they are [X, V] per body.
+        self._forces = SheetForces(self.sheet, sc.sheet, self._particle_rows, self._robot_rows,
+                                   self._rows)
+        # Read records are [x, y, vx, vy]: viewed as complex they are [X, V] per body, kept in
+        # Z = [X_0, V_0, X_1, V_1, ...]; _X and _V are views into it.
         # pymunk.batch is marked experimental, so its layout is checked, not assumed.
         layout = pb.get_body_layout(_READ)
         if (layout[_F.POSITION], layout[_F.VELOCITY]) != ((0, 2), (2, 2)) \
-                or pb.get_body_layout(_F.FORCE).float_stride != 2:
+                or pb.get_body_layout(_FORCE).float_stride != 2:
             raise RuntimeError(f"pymunk.batch layout changed: {layout.fields}")
+        self._Z = np.zeros(2 * self._rows, np.complex128)
+        self._X, self._V = self._Z[0::2], self._Z[1::2]
+        self._Zf = self._Z.view(np.float64).reshape(self._rows, 4)  # rows of [x, y, vx, vy]
         self._force = np.zeros((self._rows, 2))
         self._force_c = self._force.view(np.complex128)[:, 0]  # writes go to the buffer
         self._force_buf = pb.Buffer()
         self._force_buf.set_float_buf(self._force)
+        self._base = np.zeros(self._rows, np.complex128)  # actuation force, robot rows only
         self._iu, self._ju = np.triu_indices(self.n, 1)
 
         self.applied = np.zeros((2, self.n))  # actuation the plant got last tick, noise included
@@ -163,16 +180,14 @@ class World:
     def _read(self, check_order: bool = False) -> None:
         """Positions and velocities of every body as complex x + iy, one batch call."""
         self._buf.clear()
-        pb.get_space_bodies(self.space, _READ | (_F.BODY_ID if check_order else _F(0)), self._buf)
-        if check_order and not np.array_equal(np.frombuffer(self._buf.int_buf(), np.uintp),
-                                              self._ids):
+        pb.get_space_bodies(self.space, _READ_IDS if check_order else _READ, self._buf)
+        if check_order and bytes(self._buf.int_buf()) != self._ids_bytes:
             raise RuntimeError("pymunk reordered its bodies: batch rows no longer match")
-        Z = np.frombuffer(self._buf.float_buf(), np.complex128).reshape(self._rows, 2)
-        self._X, self._V = Z[:, 0].copy(), Z[:, 1].copy()
+        np.copyto(self._Z, np.frombuffer(self._buf.float_buf(), np.complex128))
 
     def brake(self) -> np.ndarray:
         """The onboard watchdog: per axis at alpha_i toward zero velocity, no overshoot."""
-        Pdot = _real(self._V[self._robot_rows]).T
+        Pdot = self._Zf[self._robot_rows, 2:].T
         return np.clip(-Pdot / self.dt, -self.alpha, self.alpha)
 
     def step(self, U: np.ndarray, present: np.ndarray | None = None) -> Truth:
@@ -187,31 +202,38 @@ class World:
                 raise ValueError(f"present must have {self.n} entries, got {present.shape}")
             live &= present
         # The actuator saturates at alpha_i; the noise is the plant's, so it hits braking too.
-        u = np.where(live, np.clip(np.nan_to_num(U), -self.alpha, self.alpha), self.brake())
-        noise = self._rng_act.uniform(-1.0, 1.0, (2, self.n)) * (self.scenario.noise * self.alpha)
+        # (Non-finite commands only sit in columns that are not live: the brake replaces them.)
+        u = np.minimum(np.maximum(U, -self.alpha), self.alpha)
+        if not live.all():
+            u = np.where(live, u, self.brake())
+        noise = self._rng_act.uniform(-1.0, 1.0, (2, self.n)) * self._noise_scale
         self.applied = u + noise
-        base = np.zeros(self._rows, np.complex128)
+        base = self._base
         base[self._robot_rows] = self.scenario.robot_mass * (self.applied[0]
                                                              + 1j * self.applied[1])
 
         t0, h = self.t, self.h
-        paths = [self._obstacle_path(o, t0) for o in self.scenario.obstacles]
-        sheet, space, rows = self.scenario.sheet, self.space, self._rows
+        ends = [o.state((self.tick + 1) * self.dt) for o in self.scenario.obstacles]
+        moving, exact, still = self._obstacle_paths(t0, ends)
+        space, forces, Z, F, force_buf = (self.space, self._forces, self._Z, self._force_c,
+                                          self._force_buf)
         for j in range(self.substeps):
             if j:
                 self._read()
-            self._force_c[:] = (base + spring_forces(self._X, self._V, self._ea, self._eb,
-                                                     self.sheet, sheet, rows)
-                                + sag_forces(self._X, self._V, self._robot_rows, self._particle_rows,
-                                             self.sheet.W_sag, sheet, rows))
-            pb.set_space_bodies(space, _F.FORCE, self._force_buf)
-            for body, path in zip(self._obstacles, paths, strict=True):
-                body.position, body.velocity = path(t0 + j * h)
+                for body, xy in moving:
+                    body.position = xy[j]
+                for body, o in exact:
+                    p, v = o.state(t0 + j * h)
+                    body.position, body.velocity = (float(p[0]), float(p[1])), (float(v[0]),
+                                                                                float(v[1]))
+            forces(Z, base, F)
+            pb.set_space_bodies(space, _FORCE, force_buf)
             space.step(h)
         self.tick += 1
-        for body, o in zip(self._obstacles, self.scenario.obstacles, strict=True):
-            p, v = o.state(self.t)
-            body.position, body.velocity = (p[0], p[1]), (v[0], v[1])
+        for body, (p, v) in zip(self._obstacles, ends, strict=True):
+            if body not in still:
+                body.position, body.velocity = (p[0], p[1]), (v[0], v[1])
+        self._obstacle_states, self._C = ends, _centres(ends)
         self._read(check_order=True)
         self._detections = self._detect()
         truth = self.truth()
@@ -219,71 +241,88 @@ class World:
             self.contact_ticks[kind] += count > 0
         return truth
 
-    def _obstacle_path(self, o, t0: float):
-        """Obstacle state at substep times of this tick, without a state() call per substep."""
-        p0, v0 = o.state(t0)
-        p1, _ = o.state(t0 + self.dt)
-        if float(np.abs(p0 + v0 * self.dt - p1).max()) <= 1e-12:  # one segment: linear
-            vel = (float(v0[0]), float(v0[1]))
-            return lambda t: ((float(p0[0] + v0[0] * (t - t0)), float(p0[1] + v0[1] * (t - t0))),
-                              vel)
+    def _obstacle_paths(self, t0: float, ends: list) -> tuple[list, list, list]:
+        """Which obstacles need setting at this tick's substeps, and to what.
 
-        def exact(t):  # a waypoint falls inside this tick
-            p, v = o.state(t)
-            return (float(p[0]), float(p[1])), (float(v[0]), float(v[1]))
-        return exact
+        Bodies hold the state at t0. On one path segment the motion is linear: a kinematic body
+        keeps its velocity, so only a moving one gets its substep positions (computed here, no
+        state() call per substep). A waypoint inside the tick: the exact state each substep.
+        Still: untouched all tick and with the same state at its end.
+        """
+        moving, exact, still = [], [], []
+        tau, dt = None, self.dt
+        for body, o, (p0, v0), (p1, v1) in zip(self._obstacles, self.scenario.obstacles,
+                                               self._obstacle_states, ends, strict=True):
+            (x0, y0), (vx, vy), (x1, y1) = p0.tolist(), v0.tolist(), p1.tolist()
+            if max(abs(x0 + vx * dt - x1), abs(y0 + vy * dt - y1)) > 1e-12:  # a waypoint inside
+                exact.append((body, o))
+            elif vx != 0.0 or vy != 0.0:
+                if tau is None:
+                    tau = (t0 + np.arange(self.substeps) * self.h) - t0
+                moving.append((body, list(zip((p0[0] + v0[0] * tau).tolist(),
+                                              (p0[1] + v0[1] * tau).tolist(), strict=True))))
+            elif (x1, y1) == (x0, y0) and v1.tolist() == [vx, vy]:
+                still.append(body)
+        return moving, exact, still
 
     # ------------------------------------------------------------------ outputs
 
     def odom(self) -> tuple[np.ndarray, np.ndarray]:
         """True P, Pdot (2 x N) at the current tick."""
-        r = self._robot_rows
-        return _real(self._X[r]).T.copy(), _real(self._V[r]).T.copy()
+        Q = self._Zf[self._robot_rows]
+        return Q[:, :2].T.copy(), Q[:, 2:].T.copy()
 
     def sheet_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Particle positions (K x 2) and spring strains (S,), positive in tension."""
         X = self._X[self._particle_rows]
-        return _real(X), strains(X, self.sheet)
+        return self._Zf[self._particle_rows, :2], strains(X, self.sheet)
 
     def detections(self) -> list[tuple[int, np.ndarray, float]]:
         """(obstacle id, noisy centre, radius) of this tick's detections; misses left out."""
         return [(i, p.copy(), r) for i, p, r in self._detections]
 
     def _detect(self) -> list[tuple[int, np.ndarray, float]]:
-        se, out = self.scenario.sensors, []
-        for i, o in enumerate(self.scenario.obstacles):
+        se, rng, out = self.scenario.sensors, self._rng_sense, []
+        for i, (o, (p, _)) in enumerate(zip(self.scenario.obstacles, self._obstacle_states,
+                                            strict=True)):
             # Draw both every tick so the stream does not depend on which ones were missed.
-            missed = self._rng_sense.random() < se.miss_rate
-            err = self._rng_sense.normal(0.0, 1.0, 2) * se.detection_sigma
+            missed = rng.random() < se.miss_rate
+            err = rng.normal(0.0, 1.0, 2) * se.detection_sigma
             if not missed:
-                out.append((i, o.state(self.t)[0] + err, o.radius))
+                out.append((i, p + err, o.radius))
         return out
 
     def truth(self) -> Truth:
-        sc = self.scenario
+        sc, m = self.scenario, self.sheet
         P = self._X[self._robot_rows]
         iu, ju = self._iu, self._ju
         d = np.abs(P[iu] - P[ju])
-        rr = tuple((int(i), int(j)) for i, j in zip(iu[d < sc.d_r], ju[d < sc.d_r], strict=True))
+        close = d < sc.d_r
+        rr = tuple(zip(iu[close].tolist(), ju[close].tolist(), strict=True)) if close.any() else ()
+        d_max = float(d.max())
         X = self._X[self._particle_rows]
-        strain = strains(X, self.sheet)
+        L = spring_lengths(X, m)
+        strain_max = float(((L - m.L_rest) / m.L_rest).max())
         if self._obstacles:
-            C = np.array([complex(*b.position) for b in self._obstacles])
-            dro = np.abs(P[:, None] - C[None, :])
-            ro = tuple((int(i), int(o)) for i, o in np.argwhere(dro < self._radii + sc.d_r / 2))
-            hits = sheet_obstacle_hits(X, self.sheet, C, self._radii, sc.sheet.particle_radius)
-            oo = tuple(int(o) for o in np.flatnonzero(hits.obstacles))
+            dro = np.abs(P[:, None] - self._C[None, :])
+            touch = dro < self._touch
+            ro = tuple(map(tuple, np.argwhere(touch).tolist())) if touch.any() else ()
+            hits = sheet_obstacle_hits(X, m, self._C, self._radii, sc.sheet.particle_radius, L)
+            oo = tuple(np.flatnonzero(hits.obstacles).tolist())
             d_obs = float(dro.min())
-            n_ph, n_sh, n_ch = (int(hits.particle.sum()), int(hits.segment.sum()),
-                                int(hits.cell.sum()))
+            n_ph, n_sh, n_ch = (int(np.count_nonzero(hits.particle)),
+                                int(np.count_nonzero(hits.segment)), int(np.count_nonzero(hits.cell)))
         else:
             ro, oo, d_obs, n_ph, n_sh, n_ch = (), (), float("inf"), 0, 0, 0
         return Truth(tick=self.tick, t=self.t, d_min_agent=float(d.min()), d_min_obstacle=d_obs,
-                     d_max_pair=float(d.max()), max_strain=max(float(strain.max()), 0.0),
-                     robot_robot=rr, robot_obstacle=ro, object_obstacle=oo, particle_hits=n_ph,
-                     segment_hits=n_sh, cell_hits=n_ch, overstretched=bool(d.max() > sc.cbf.d_max))
+                     d_max_pair=d_max, max_strain=max(strain_max, 0.0), robot_robot=rr,
+                     robot_obstacle=ro, object_obstacle=oo, particle_hits=n_ph, segment_hits=n_sh,
+                     cell_hits=n_ch, overstretched=d_max > sc.cbf.d_max)
 
 
-def _real(z: np.ndarray) -> np.ndarray:
-    """Complex x + iy (n,) -> n x 2 real."""
-    return np.stack([z.real, z.imag], axis=1)
+def _centres(states: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Obstacle centres as complex x + iy, exactly the positions set on their bodies."""
+    C = np.empty(len(states), np.complex128)
+    C.real = [p[0] for p, _ in states]
+    C.imag = [p[1] for p, _ in states]
+    return C

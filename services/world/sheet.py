@@ -144,56 +144,112 @@ def sag_weights(X0: np.ndarray, P: np.ndarray) -> np.ndarray:
     return W
 
 
-def sag_forces(X: np.ndarray, V: np.ndarray, robot_rows: np.ndarray, particle_rows: np.ndarray,
-               W: np.ndarray, sheet: Sheet, n_rows: int) -> np.ndarray:
-    """Pull of each particle toward its sag anchor W @ P (complex, one per body row).
+class SheetForces:
+    """Spring and sag forces on every body, once per physics substep.
 
-    Gravity in the top view: a hanging sheet's projection stays between its grasp points
-    instead of drifting away when its springs are slack. No reaction on the robots (it
-    goes out of plane, into the grasp); grasped particles have a zero pull by construction.
+    Bodies are the physics engine's rows; their state comes interleaved as complex numbers,
+    Z = [X_0, V_0, X_1, V_1, ...] (position x + iy, velocity), the engine's batch layout.
+    Everything that does not change between substeps is built here once: gather and scatter
+    indices, sag weights per row, the spring law's constants, buffers and views into them.
+    At these sizes a numpy call costs more than its arithmetic, so a substep is a fixed run of
+    ~30 of them and no Python loop (complex numbers: fancy-indexing a 1-D complex array is ~6x
+    faster than rows of an n x 2 array).
     """
-    A = W @ X[robot_rows]
-    Va = W @ V[robot_rows]
-    f = sheet.sag_stiffness * (A - X[particle_rows]) + sheet.sag_damping * (Va - V[particle_rows])
-    out = np.zeros(n_rows, np.complex128)
-    out[particle_rows] = f
-    out[robot_rows] = 0.0
-    return out
+
+    def __init__(self, m: SheetModel, sheet: Sheet, particle_rows: np.ndarray,
+                 robot_rows: np.ndarray, n_rows: int):
+        if np.any(m.L_rest < m.L_slack):
+            raise ValueError("sheet rest lengths below the slack lengths")
+        self.n_rows = n_rows
+        a, b = particle_rows[m.edges[:, 0]], particle_rows[m.edges[:, 1]]
+        S = len(a)
+        # One gather gives X_b, V_b, X_a, V_a for every spring s joining bodies a[s], b[s].
+        self._gather = np.concatenate([2 * b, 2 * b + 1, 2 * a, 2 * a + 1])
+        self._G = np.empty(4 * S, np.complex128)
+        self._D = np.empty(2 * S, np.complex128)  # [X_b - X_a, V_b - V_a]
+        # Force components [fx_0, fy_0, fx_1, ...] scatter to float slots 2 row, 2 row + 1.
+        self._scatter_a = np.stack([2 * a, 2 * a + 1], axis=1).ravel()
+        self._scatter_b = np.stack([2 * b, 2 * b + 1], axis=1).ravel()
+        # The spring law per regime, row 0 taut and row 1 pushed in (module docstring):
+        # tension = k (L - L_ref) + c dL/dt; row 1 holds L_slack - L, hence -k_compression.
+        kt, kc, c = sheet.k_tension, sheet.k_compression, sheet.damping
+        self._L_ref = np.stack([m.L_rest, -m.L_slack])
+        self._k = np.repeat([[kt], [-kc]], S, axis=1)  # full size: a broadcast costs 2x here
+        self._c = np.repeat([[c], [c * (kc / kt)]], S, axis=1)
+        self._L = np.empty((2, S))  # [L, -L]
+        self._Q, self._on, self._cL = np.empty((2, S)), np.empty((2, S)), np.empty((2, S))
+        # Complex with a zero imaginary part: dividing or multiplying a complex array by these
+        # is what numpy does with a real one after casting it, without the cast.
+        self._Lm, self._T = np.zeros(S, np.complex128), np.zeros(S, np.complex128)
+        self._n, self._f = np.empty(S, np.complex128), np.empty(S, np.complex128)
+        self._eps = np.full(S, 1e-12)  # floor under L (an array: faster than a scalar here)
+        N = len(robot_rows)
+        self._robot_gather = np.concatenate([2 * robot_rows, 2 * robot_rows + 1])  # X_r, V_r
+        self._PV = np.empty(2 * N, np.complex128)
+        # Sag weights per body row (complex, as numpy would cast them per call). Only free
+        # particles feel the sag: robots and obstacles have none, grasped particles are robots.
+        self._W = np.zeros((n_rows, N), np.complex128)
+        self._W[particle_rows] = m.W_sag
+        self._no_sag = np.setdiff1d(np.arange(n_rows), np.setdiff1d(particle_rows, robot_rows))
+        sag_k = np.array([[sheet.sag_stiffness], [sheet.sag_damping]], np.complex128)
+        self._sag_k = np.repeat(sag_k, n_rows, axis=1)  # full size, complex: no cast, no broadcast
+        self._E = np.empty((2, n_rows), np.complex128)  # [anchor - X, anchor velocity - V]
+        self._A = np.empty((2, n_rows), np.complex128)  # anchor position, velocity
+        self._sag = np.empty(n_rows, np.complex128)
+        # Views made once: ~20 new views a substep cost about as much as three numpy calls.
+        G, D, L, Q, E, A, PV = self._G, self._D, self._L, self._Q, self._E, self._A, self._PV
+        self._views = (G[:2 * S], G[2 * S:], D[:S], D[S:], L[0], L[1], Q[0], Q[1],
+                       self._Lm.real, self._T.real, self._f.real, self._f.view(np.float64),
+                       E[0], E[1], A[0], A[1], PV[:N], PV[N:])
+
+    def __call__(self, Z: np.ndarray, base: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """out = base + spring + sag force on each body row, complex fx + i fy (n_rows,).
+
+        base is the bodies' own force (the robots' actuation): it must be zero wherever the
+        sag acts (free particles), so it takes the sag's place on the other rows.
+        """
+        Gb, Ga, d, dV, L, L_neg, Q0, Q1, Lm, T, Ldot, f, E0, E1, A, Va, P, Pdot = self._views
+        Q, n, rows2 = self._Q, self._n, 2 * self.n_rows
+        Z.take(self._gather, out=self._G, mode="clip")  # indices in range: no check needed
+        np.subtract(Gb, Ga, self._D)
+        np.abs(d, L)
+        np.negative(L, L_neg)
+        np.divide(d, np.maximum(L, self._eps, out=Lm), n)  # unit vector a -> b
+        np.multiply(np.conjugate(n, self._f), dV, self._f)  # real part: dL/dt
+        # The law with its regime as a 0/1 factor. At most one row is 1 (L_rest >= L_slack),
+        # so the sum over the rows is the law's value to the last bit. A slack spring
+        # transmits nothing, damping included: a hanging sheet does not drag.
+        np.subtract(self._L, self._L_ref, Q)  # [stretch, -squeeze]
+        on = np.heaviside(Q, 0.0, self._on)
+        np.multiply(Q, self._k, Q)
+        np.add(Q, np.multiply(self._c, Ldot, self._cL), Q)
+        np.multiply(Q, on, Q)
+        np.add(Q0, Q1, T)  # tension
+        np.multiply(self._T, n, self._f)  # force on end a
+        F = np.bincount(self._scatter_a, f, rows2)
+        F -= np.bincount(self._scatter_b, f, rows2)
+        # Sag: the pull of each particle toward its anchor W @ P (see sag_weights). Gravity
+        # in the top view: a hanging sheet's projection stays between its grasp points instead
+        # of drifting away when its springs are slack. No reaction on the robots (it goes out
+        # of plane, into the grasp); grasped particles have a zero pull by construction.
+        Z.take(self._robot_gather, out=self._PV, mode="clip")
+        np.subtract(self._W.dot(P, A), Z[0::2], E0)
+        np.subtract(self._W.dot(Pdot, Va), Z[1::2], E1)
+        np.multiply(self._E, self._sag_k, self._E)
+        sag = np.add(E0, E1, self._sag)
+        no = self._no_sag
+        sag[no] = base[no]
+        return np.add(F.view(np.complex128), sag, out)
 
 
-def spring_tension(L: np.ndarray, Ldot: np.ndarray, L_rest: np.ndarray, L_slack: np.ndarray,
-                   k_tension: float, k_compression: float, damping: float) -> np.ndarray:
-    """Force along each spring, positive in tension (see the module docstring)."""
-    stretch, squeeze = L - L_rest, L - L_slack
-    taut, pushed = stretch > 0.0, squeeze < 0.0
-    # A slack spring transmits nothing, damping included: a hanging sheet does not drag.
-    c = damping * (taut + pushed * (k_compression / k_tension))
-    return (k_tension * np.maximum(stretch, 0.0) + k_compression * np.minimum(squeeze, 0.0)
-            + c * Ldot)
-
-
-def spring_forces(X: np.ndarray, V: np.ndarray, a: np.ndarray, b: np.ndarray, m: SheetModel,
-                  sheet: Sheet, n_rows: int) -> np.ndarray:
-    """Net spring force on each of n_rows bodies, complex fx + i fy.
-
-    X, V: complex positions and velocities of the bodies; spring s joins bodies a[s], b[s].
-    Complex numbers because fancy-indexing a 1-D complex array is ~6x faster than rows of
-    an n x 2 array, and this runs every substep.
-    """
-    d = X[b] - X[a]
-    L = np.abs(d)
-    n = d / np.maximum(L, 1e-12)
-    Ldot = (np.conj(n) * (V[b] - V[a])).real
-    f = spring_tension(L, Ldot, m.L_rest, m.L_slack, sheet.k_tension, sheet.k_compression,
-                       sheet.damping) * n  # on end a, toward b when taut
-    fx, fy = f.real, f.imag
-    return (np.bincount(a, fx, n_rows) - np.bincount(b, fx, n_rows)
-            + 1j * (np.bincount(a, fy, n_rows) - np.bincount(b, fy, n_rows)))
+def spring_lengths(X: np.ndarray, m: SheetModel) -> np.ndarray:
+    """Length of each spring. X: K complex particle positions."""
+    return np.abs(X[m.edges[:, 1]] - X[m.edges[:, 0]])
 
 
 def strains(X: np.ndarray, m: SheetModel) -> np.ndarray:
     """(L - L_rest) / L_rest per spring, positive in tension. X: K complex positions."""
-    return (np.abs(X[m.edges[:, 1]] - X[m.edges[:, 0]]) - m.L_rest) / m.L_rest
+    return (spring_lengths(X, m) - m.L_rest) / m.L_rest
 
 
 def segment_point_distance(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -227,34 +283,36 @@ class SheetHits:
     particle: np.ndarray  # K x M: particle centre closer than r_o + particle_radius
     segment: np.ndarray  # S x M: spring segment closer than r_o to the centre
     cell: np.ndarray  # T x M: obstacle centre inside a sheet triangle (the footprint)
-
-    @property
-    def obstacles(self) -> np.ndarray:
-        """M: obstacle touches the sheet by any of the three tests."""
-        return self.particle.any(axis=0) | self.segment.any(axis=0) | self.cell.any(axis=0)
+    obstacles: np.ndarray  # M: obstacle touches the sheet by any of the three tests
 
 
 def sheet_obstacle_hits(X: np.ndarray, m: SheetModel, C: np.ndarray, R: np.ndarray,
-                        particle_radius: float) -> SheetHits:
+                        particle_radius: float, L: np.ndarray | None = None) -> SheetHits:
     """Intersections of the sheet (K complex particle positions X) with obstacle circles.
 
-    C: M complex centres, R: their radii. Springs do not collide in the physics, so a thin
-    obstacle can slip between particles: the segment test catches it on a spring, the cell
-    test while it sits inside the sheet's footprint between springs.
+    C: M complex centres, R: their radii; L: the spring lengths if already known. Springs do
+    not collide in the physics, so a thin obstacle can slip between particles: the segment
+    test catches it on a spring, the cell test while it sits inside the sheet's footprint
+    between springs.
     """
-    dist = np.abs(X[:, None] - C[None, :])
-    hits = SheetHits(particle=dist < R + particle_radius,
-                     segment=np.zeros((len(m.edges), len(C)), dtype=bool),
-                     cell=np.zeros((len(m.cells), len(C)), dtype=bool))
-    A, B = X[m.edges[:, 0]], X[m.edges[:, 1]]
+    # M x K, obstacle-major: the reductions over particles run along contiguous rows.
+    dist = np.abs(C[:, None] - X[None, :])
+    particle = dist < (R + particle_radius)[:, None]
+    obstacles = particle.any(axis=1)
+    segment = np.zeros((len(m.edges), len(C)), dtype=bool)
+    cell = np.zeros((len(m.cells), len(C)), dtype=bool)
+    if L is None:
+        L = spring_lengths(X, m)
     # Any point of a spring or of a triangle (its sides are springs) lies within the longest
     # spring of a particle: obstacles farther than that cannot hit, skip them.
-    near = np.flatnonzero(dist.min(axis=0) < R + np.abs(B - A).max())
+    near = np.flatnonzero(dist.min(axis=1) < R + L.max())
     if len(near):
-        hits.segment[:, near] = segment_point_distance(A, B, C[near]) < R[near]
+        A, B = X[m.edges[:, 0]], X[m.edges[:, 1]]
+        segment[:, near] = segment_point_distance(A, B, C[near]) < R[near]
         t = m.cells
-        hits.cell[:, near] = points_in_triangles(X[t[:, 0]], X[t[:, 1]], X[t[:, 2]], C[near])
-    return hits
+        cell[:, near] = points_in_triangles(X[t[:, 0]], X[t[:, 1]], X[t[:, 2]], C[near])
+        obstacles[near] |= segment[:, near].any(axis=0) | cell[:, near].any(axis=0)
+    return SheetHits(particle=particle.T, segment=segment, cell=cell, obstacles=obstacles)
 
 
 def stability_number(m: SheetModel, sheet: Sheet, h: float) -> float:

@@ -121,6 +121,46 @@ def test_pulled_past_the_rest_size_shows_strain():
     assert max(strain.max(), 0.0) == pytest.approx(truths[-1].max_strain)
 
 
+def test_batched_sheet_forces_follow_the_plain_spring_law_in_every_regime():
+    # The substep's batched kernel against the law written spring by spring (sheet module
+    # docstring) on a sheet driven into all three regimes, with sag and the robots' own force.
+    w = World(S2)
+    m, sh, rows = w.sheet, S2.sheet, w._particle_rows
+    rng = np.random.default_rng(4)
+    X0 = m.X0[:, 0] + 1j * m.X0[:, 1]
+    Xp = X0 * rng.uniform(0.3, 8.0, len(X0))  # scale = 5: springs pushed, slack and taut
+    Vp = rng.normal(0.0, 1.0, len(X0)) + 1j * rng.normal(0.0, 1.0, len(X0))
+    Z = w._Z.copy()
+    Z[2 * rows], Z[2 * rows + 1] = Xp, Vp
+    base = np.zeros(w._rows, complex)
+    base[w._robot_rows] = rng.normal(0.0, 1.0, S2.n) + 1j * rng.normal(0.0, 1.0, S2.n)
+
+    e0, e1 = m.edges[:, 0], m.edges[:, 1]
+    d = Xp[e1] - Xp[e0]
+    L = np.abs(d)
+    n = d / L
+    Ldot = (np.conj(n) * (Vp[e1] - Vp[e0])).real
+    taut, pushed = L > m.L_rest, L < m.L_slack
+    assert taut.any() and pushed.any() and (~taut & ~pushed).any()
+    T = np.where(taut, sh.k_tension * (L - m.L_rest) + sh.damping * Ldot, 0.0)
+    T += np.where(pushed, sh.k_compression * (L - m.L_slack)
+                  + sh.damping * sh.k_compression / sh.k_tension * Ldot, 0.0)
+    F, size = np.zeros(len(X0), complex), np.zeros(len(X0))  # size: sum of |terms| per body
+    for k, sign in ((e0, 1.0), (e1, -1.0)):
+        np.add.at(F, k, sign * T * n)
+        np.add.at(size, k, np.abs(T))
+    P, Pdot = Xp[m.grasp], Vp[m.grasp]
+    sag = sh.sag_stiffness * (m.W_sag @ P - Xp) + sh.sag_damping * (m.W_sag @ Pdot - Vp)
+    sag[m.grasp] = 0.0  # no reaction on the robots
+    expect, tol = base.copy(), np.abs(base)
+    expect[rows] += F + sag
+    tol[rows] += size + np.abs(sag)
+
+    got = w._forces(Z, base, np.empty(w._rows, complex))
+    assert np.all(np.abs(got - expect) <= 1e-12 * tol)  # a sum's rounding, body by body
+    assert np.count_nonzero(sag) == len(X0) - S2.n  # every free particle felt the sag
+
+
 # ---------------------------------------------------------------- (3) sheet-obstacle contact
 
 
@@ -184,6 +224,26 @@ def test_segment_and_footprint_geometry():
     assert not sheet_obstacle_hits(X, m, np.array([mid - 0.006j]), r, r_p).obstacles[0]
     hits = sheet_obstacle_hits(X, m, np.array([mid + 0.1j]), r, r_p)  # inside, between springs
     assert not hits.particle.any() and not hits.segment.any() and hits.obstacles[0]
+
+
+def test_obstacle_bodies_follow_their_paths_tick_by_tick():
+    # Waypoints inside ticks, a segment at rest, a straight segment and a static obstacle:
+    # after every tick the kinematic bodies sit exactly on the scenario's states.
+    path = ((0.0, -0.3, -3.0), (0.4321, -0.3, -3.0), (1.2345, 0.1, -0.4), (2.0071, 0.4, 3.0))
+    obstacles = (Obstacle(center=(-0.3, -3.0), radius=0.2, path=path),
+                 Obstacle(center=(3.0, 3.0), radius=0.3, velocity=(-0.7, 0.2)),
+                 Obstacle(center=(4.6, 5.4), radius=0.6))
+    sc = S1.replace(obstacles=obstacles)
+    w = World(sc)
+    for _ in range(250):
+        tr = w.step(np.zeros((2, sc.n)))
+        P, _ = w.odom()
+        for o, body in zip(sc.obstacles, w._obstacles, strict=True):
+            p, v = o.state(w.t)
+            assert tuple(body.position) == tuple(p) and tuple(body.velocity) == tuple(v)
+        C = np.array([o.state(w.t)[0] for o in sc.obstacles])
+        assert tr.d_min_obstacle == pytest.approx(np.linalg.norm(P.T[:, None] - C[None],
+                                                                 axis=2).min(), rel=1e-12)
 
 
 # ---------------------------------------------------------------- (4) robot contacts
