@@ -8,9 +8,11 @@ folder in FLEXFORM_RUN_DIR. Bad arguments or a bad scenario: one line, exit 2.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import logging
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -24,12 +26,20 @@ ENV_PROFILE = "FLEXFORM_PROFILE"  # a folder: each node writes <service module>-
 EXIT_BAD_INPUT = 2
 
 
-def run(main: Callable[[], int], name: str) -> NoReturn:
-    """A service's ``__main__``: exit with main()'s code; under cProfile if FLEXFORM_PROFILE is set.
+def run(module: str, name: str) -> NoReturn:
+    """A service's ``__main__``: import ``module`` and exit with its main()'s code; under
+    cProfile if FLEXFORM_PROFILE is set. Importing here, after the USR1 handler, lets a
+    node stuck while importing still say where.
 
     ``FLEXFORM_PROFILE=/tmp/prof flexform up paper-s1`` profiles every node of a run;
     read one with ``python -m pstats /tmp/prof/driver-1234.prof``.
     """
+    # `kill -USR1 PID`: every thread's Python stack into the node's log (the supervisor does it
+    # to a node that is not ready in time or whose run stalled)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    import importlib
+
+    main: Callable[[], int] = importlib.import_module(module).main
     folder = os.environ.get(ENV_PROFILE)
     if not folder:
         sys.exit(main())

@@ -181,6 +181,7 @@ class Supervisor:
                     self.say(f"event=not_ready service={c.name} reason={why}")
                     if not self.interrupted:
                         self.failed = c.name
+                        self._dump_stacks([c])
                         sys.stderr.write(f"flexform: {c.name} {why}; see {c.log_path}\n")
                     return False
                 time.sleep(0.02)
@@ -196,8 +197,19 @@ class Supervisor:
         if idle > self.stack.stall_timeout_s:
             self.failed = "stalled"
             self.say(f"event=stalled tick={book.last_tick} idle_s={idle:.1f}")
+            self._dump_stacks(self.children)
             sys.stderr.write(f"\nflexform: no new tick for {idle:.0f} s (stall_timeout_s) after tick "
                              f"{book.last_tick}; see the logs in {self.run_dir / 'logs'}\n")
+
+    def _dump_stacks(self, children: list[Child]) -> None:
+        """SIGUSR1: each running node writes every thread's stack into its log (common.node.run)."""
+        for c in children:
+            if c.running:
+                try:
+                    os.kill(c.proc.pid, signal.SIGUSR1)
+                except ProcessLookupError:
+                    pass
+        time.sleep(0.3)
 
     def _watch_children(self) -> None:
         now = time.monotonic()

@@ -1,4 +1,3 @@
 from common.node import run
-from services.controller.node import main
 
-run(main, "controller")
+run("services.controller.node", "controller")

@@ -1,4 +1,3 @@
 from common.node import run
-from services.driver.node import main
 
-run(main, "driver")
+run("services.driver.node", "driver")

@@ -1,4 +1,3 @@
 from common.node import run
-from services.recorder.node import main
 
-run(main, "recorder")
+run("services.recorder.node", "recorder")

@@ -1,4 +1,3 @@
 from common.node import run
-from services.tracker.node import main
 
-run(main, "tracker")
+run("services.tracker.node", "tracker")

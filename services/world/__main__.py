@@ -1,4 +1,3 @@
 from common.node import run
-from services.world.node import main
 
-run(main, "world")
+run("services.world.node", "world")
