@@ -397,7 +397,8 @@ class Books:
             **self.outcome(),
             "stack": {
                 "services": {c.name: {"restarts": c.restarts, "pids": c.pids,
-                                      "rejected": int(sum(stats.get(c.name, {}).get("rejected", {}).values()))}
+                                      "rejected": int(sum(stats.get(c.name, {}).get("rejected", {}).values())),
+                                      "cpu_s": stats.get(c.name, {}).get("cpu_s")}
                              for c in sup.children},
                 "restarts": sum(c.restarts for c in sup.children),
                 "rejected": int(sum(sum(v.get("rejected", {}).values()) for v in stats.values())),

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import platform
+import statistics
 import time
 from pathlib import Path
 
@@ -81,6 +82,16 @@ def _row(r: dict) -> str:
             f"p99={r['tick_ms_p99']:.3f} ms  (QP p50={r['qp_ms_p50']:.3f} ms)")
 
 
+REPEATS = 3  # lockstep pairs (with / without recorder) per `bench stack`
+
+
+def cpu_per_tick(summary: dict) -> dict[str, float]:
+    """CPU ms per control tick of each node (all its threads, start-up included)."""
+    ticks = max(round(summary["t_end"] / summary["dt"]), 1)
+    return {name: round(1e3 * svc["cpu_s"] / ticks, 3) for name, svc in summary["stack"]["services"].items()
+            if svc.get("cpu_s") is not None}
+
+
 def run_stack(scenario: str, *extra: str) -> dict:
     """One `flexform up` in a fresh run folder; returns its summary."""
     import subprocess
@@ -104,16 +115,29 @@ def stack_records(quick: bool = False) -> list[dict]:
         scenario = str(Path(tempfile.mkdtemp(prefix="flexform-bench-")) / "paper-s1-short.toml")
         Path(scenario).write_text(text.replace("t_max = 45.0", "t_max = 3.0"))
     records = []
+    # Alternating pairs, median of each: one run varies by +-10 % and the recorder's cost is
+    # about that size, so a single pair cannot tell it.
     variants = [("lockstep", ()), ("lockstep-no-recorder", ("--no-record",))]
-    for name, extra in variants:
-        s = run_stack(scenario, *extra)
+    runs: dict[str, list[dict]] = {name: [] for name, _ in variants}
+    for _ in range(1 if quick else REPEATS):
+        for name, extra in variants:
+            runs[name].append(run_stack(scenario, *extra))
+    for name, _ in variants:
+        ss = sorted(runs[name], key=lambda s: s["stack"]["realtime_factor"] or 0.0)
+        s = ss[len(ss) // 2]  # the median run
         st = s["stack"]
         records.append({"name": f"paper-s1/{name}", "mode": "lockstep", "n_robots": s["n_robots"],
                         "lockstep_rtf": st["realtime_factor"], "wall_s": st["wall_s"], "t_end": s["t_end"],
                         "reached": s["reached"], "hops_ms": st.get("hops_ms"),
+                        "lockstep_rtf_runs": [r["stack"]["realtime_factor"] for r in runs[name]],
+                        "cpu_ms_per_tick": cpu_per_tick(s),
                         "state_to_cmd_ms_p50": st["state_to_cmd_ms"]["p50"],
                         "state_to_cmd_ms_p99": st["state_to_cmd_ms"]["p99"]})
         print(_stack_row(records[-1]), flush=True)
+    rec, bare = (statistics.median(runs[n][i]["stack"]["realtime_factor"] for i in range(len(runs[n])))
+                 for n, _ in variants)
+    print(f"recorder cost: {100 * (1 - rec / bare):.1f} % of the lockstep real-time factor "
+          f"(median {rec:.2f} vs {bare:.2f})", flush=True)
     s = run_stack(scenario, "--realtime")
     st = s["stack"]
     records.append({"name": "paper-s1/realtime", "mode": "realtime", "n_robots": s["n_robots"],
