@@ -142,6 +142,16 @@ def test_rejects_non_finite_numbers(token):
     rejects(m.Odom, bad)
 
 
+def rejects_with(name: str, path: tuple, value) -> None:
+    """The sample message `name` with the field at `path` set to `value` must be rejected."""
+    d = as_dict(samples()[name])
+    node = d
+    for p in path[:-1]:
+        node = node[p]
+    node[path[-1]] = value
+    rejects(m.MESSAGE_TYPES[name], d)
+
+
 @pytest.mark.parametrize("name,path,value", [
     ("Odom", ("p",), [1.0]), ("Odom", ("p",), [1.0, 2.0, 3.0]), ("Odom", ("v",), []),
     ("Tracks", ("tracks", 0, "cov"), [0.0] * 15), ("Tracks", ("tracks", 0, "cov"), [0.0] * 17),
@@ -149,12 +159,7 @@ def test_rejects_non_finite_numbers(token):
     ("ControllerStatus", ("active", 0), ["agent", 0]), ("Target", ("P_d",), []),
 ])
 def test_rejects_wrong_sizes(name, path, value):
-    d = as_dict(samples()[name])
-    node = d
-    for p in path[:-1]:
-        node = node[p]
-    node[path[-1]] = value
-    rejects(m.MESSAGE_TYPES[name], d)
+    rejects_with(name, path, value)
 
 
 @pytest.mark.parametrize("name,path,value", [
@@ -167,12 +172,7 @@ def test_rejects_wrong_sizes(name, path, value):
     ("Event", ("kind",), ""), ("Tracks", ("tracks", 0, "age"), -0.1),
 ])
 def test_rejects_out_of_range_values(name, path, value):
-    d = as_dict(samples()[name])
-    node = d
-    for p in path[:-1]:
-        node = node[p]
-    node[path[-1]] = value
-    rejects(m.MESSAGE_TYPES[name], d)
+    rejects_with(name, path, value)
 
 
 def test_robot_index_range_is_checked_when_n_robots_is_known():
