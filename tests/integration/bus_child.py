@@ -50,6 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     bus = Bus(args.service, args.ns, connect=args.connect, listen=args.listen)
     if not args.no_signals:
         bus.install_signal_handlers()
+    else:  # Python's default (KeyboardInterrupt), even when started from a background job,
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # which inherits SIGINT ignored
     t = bus.topics
     pubs = {}
     if args.role == "echo":
