@@ -202,12 +202,7 @@ def markdown(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _standalone(argv: list[str] | None = None) -> int:
-    """`python -m tools.chaos ...` = `flexform chaos ...`."""
-    from tools.cli import main
-
-    return main(["chaos", *(sys.argv[1:] if argv is None else argv)])
-
-
 if __name__ == "__main__":
-    sys.exit(_standalone())
+    from tools.cli import standalone
+
+    sys.exit(standalone("chaos"))

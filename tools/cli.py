@@ -188,5 +188,10 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def standalone(command: str) -> int:
+    """`python -m tools.<command> ARGS` = `flexform <command> ARGS` (same parser, same errors)."""
+    return main([command, *sys.argv[1:]])
+
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -192,12 +192,7 @@ def _stats(run: Path, service: str) -> dict:
         return {}
 
 
-def _standalone(argv: list[str] | None = None) -> int:
-    """`python -m tools.faults ...` = `flexform faults ...`."""
-    from tools.cli import main
-
-    return main(["faults", *(sys.argv[1:] if argv is None else argv)])
-
-
 if __name__ == "__main__":
-    sys.exit(_standalone())
+    from tools.cli import standalone
+
+    sys.exit(standalone("faults"))

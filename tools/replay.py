@@ -168,13 +168,7 @@ def register(subparsers) -> None:
     r.set_defaults(func=cmd_replay)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """`python -m tools.replay ...`: the same as `flexform replay ...`."""
-    p = argparse.ArgumentParser(prog="flexform")
-    register(p.add_subparsers(dest="command", required=True))
-    args = p.parse_args(["replay", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    from tools.cli import standalone
+
+    sys.exit(standalone("replay"))

@@ -166,14 +166,7 @@ def register(subparsers) -> None:
     r.set_defaults(func=cmd_report)
 
 
-
-def main(argv: list[str] | None = None) -> int:
-    """`python -m tools.report ...`: the same as `flexform report ...`."""
-    p = argparse.ArgumentParser(prog="flexform")
-    register(p.add_subparsers(dest="command", required=True))
-    args = p.parse_args(["report", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    from tools.cli import standalone
+
+    sys.exit(standalone("report"))
