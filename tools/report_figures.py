@@ -107,6 +107,14 @@ def _frame(ax, title: str) -> None:
     ax.grid(alpha=0.3)
 
 
+def _save(fig, path: Path, rect=None) -> Path:
+    """Lay out, write as PNG, free the figure; the path written."""
+    fig.tight_layout(rect=rect)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
 def fig_trajectories(run, a: dict, out: Path) -> Path:
     sc, t, P, Q = run.scenario, a["t"], a["P"], a["Q"]
     rm = RunMetrics(sc)
@@ -147,11 +155,7 @@ def fig_trajectories(run, a: dict, out: Path) -> Path:
     step = (t[-1] - t[0]) / max(n_poly - 1, 1)
     _frame(ax, f"{sc.name}: trajectories, formation every {step:.1f} s (t = 0 ... {t[-1]:.1f} s)")
     ax.legend(fontsize=7, loc="upper left")
-    path = out / "trajectories.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "trajectories.png")
 
 
 def snapshot_times(t_end: float) -> list[float]:
@@ -205,11 +209,7 @@ def fig_snapshots(run, a: dict, out: Path) -> Path:
                plt.Line2D([], [], color="0.6", lw=0.7, label="trajectories so far")]
     fig.legend(handles=handles, loc="lower center", ncol=6, fontsize=8)
     fig.suptitle(f"{sc.name}: snapshots", fontsize=11)
-    fig.tight_layout(rect=(0, 0.05, 1, 0.97))
-    path = out / "snapshots.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "snapshots.png", rect=(0, 0.05, 1, 0.97))
 
 
 def fig_errors(run, a: dict, out: Path) -> Path:
@@ -229,11 +229,7 @@ def fig_errors(run, a: dict, out: Path) -> Path:
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper right")
-    fig.tight_layout()
-    path = out / "errors.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "errors.png")
 
 
 def fig_distances(run, a: dict, out: Path) -> Path:
@@ -266,11 +262,7 @@ def fig_distances(run, a: dict, out: Path) -> Path:
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper right" if ax is ax1 else "lower right")
-    fig.tight_layout()
-    path = out / "distances.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "distances.png")
 
 
 def fig_qp_time(run, a: dict, out: Path) -> Path:
@@ -288,11 +280,7 @@ def fig_qp_time(run, a: dict, out: Path) -> Path:
     ax.set_title(f"{run.scenario.name}: QP solve time, {len(qp)} ticks (controller/status)", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = out / "qp_time.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "qp_time.png")
 
 
 def write_figures(run, metrics: dict, out: Path) -> list[Path]:
