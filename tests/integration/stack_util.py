@@ -8,9 +8,16 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 import tomllib
 from pathlib import Path
+
+import numpy as np
+
+from common.braking import braking_distance
+from common.bus import Bus
+from common.messages import Actuation, Cmd, Truth
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -116,11 +123,6 @@ class Observer:
     """
 
     def __init__(self, up: Up, n: int, stop_tick: int | None = None):
-        import threading
-
-        from common.bus import Bus
-        from common.messages import Actuation, Cmd, Truth
-
         self.cmds: dict[int, set[int]] = {}
         self.P: dict[int, object] = {}
         self.acting: dict[int, dict[int, bool]] = {}
@@ -134,10 +136,6 @@ class Observer:
         self._thread.start()
 
     def _run(self) -> None:
-        import numpy as np
-
-        from common.messages import Cmd, Truth
-
         while not self._bus.stopping:
             for _, m in self._bus.recv(timeout=0.2):
                 if isinstance(m, Truth):
@@ -175,10 +173,6 @@ def check_braking(obs: Observer, robot: int, a: int, b: int, alpha: float, dt: f
     """Robot without fresh commands over ticks [a, b]: it must brake from tick a on and, if the
     stretch is long enough, come to rest within its braking distance. Returns the figures;
     AssertionError says what failed."""
-    import numpy as np
-
-    from common.braking import braking_distance
-
     P = obs.P
     assert all(k in P for k in range(a - 1, b + 2)), f"observer missed ticks in {a - 1}..{b + 1}"
     vel = {k: (P[k + 1][robot] - P[k][robot]) / dt for k in range(a - 1, b + 1)}

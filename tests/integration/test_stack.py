@@ -105,7 +105,7 @@ def test_kill_9_mid_run(tmp_path, victim):
     assert not any(s["contacts"].values()) and s["reached"], s
     sc = load_scenario("paper-s1")
     last = min(max(obs.P) - 1, round(s["t_end"] / sc.dt))  # then the stack stops, controller first
-    stretches = {i: [(a, b) for a, b in braking_stretches(obs, i, k_kill, last)] for i in range(4)}
+    stretches = {i: braking_stretches(obs, i, k_kill, last) for i in range(4)}
     figures = [check_braking(obs, i, a, b, float(sc.alpha[i]), sc.dt) for i in range(4) for a, b in stretches[i]]
     print(victim, "braking:", figures)
     if victim == "driver-2":
