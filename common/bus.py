@@ -106,7 +106,11 @@ class Publisher:
             encoding=zenoh.Encoding.APPLICATION_JSON,
             # BLOCK: a full queue slows the sender instead of silently dropping state/commands.
             congestion_control=zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP,
-            express=True)
+            # Not express: a node's burst (the world's odom x N, detections, truth, clock) leaves
+            # as one batch per link instead of one frame each. Measured: receiver CPU 267 -> 111 us
+            # per 8-message burst, round trip 461 -> 222 us; a lone message is not delayed
+            # (196 vs 203 us); paper-s1 lockstep 1.49/1.55 -> 1.74/1.74 (docs/benchmarks.md).
+            express=False)
 
     def put(self, msg: Message) -> Message:
         """Stamp, validate (MessageError if a receiver would reject it), send; returns what was sent."""
