@@ -14,21 +14,25 @@ from services.controller.cbf_rows import virtual_fractions
 VIOLATION_TOL = 1e-3  # a bound broken by more than 1 mm counts
 
 
+def polygon_distances(V: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Distance from each point C[:, j] (2xM) to the closed polygon V (2xN); 0 inside (even-odd)."""
+    A = V[:, :, None]  # 2 x N x 1: edge starts, against M points
+    AB = np.roll(V, -1, axis=1)[:, :, None] - A
+    AC = C[:, None, :] - A  # 2 x N x M
+    t = np.clip(np.sum(AC * AB, axis=0) / np.maximum(np.sum(AB * AB, axis=0), 1e-18), 0, 1)
+    dist = np.min(np.hypot(*(AC - AB * t)), axis=0)
+    # even-odd ray cast to +x
+    ya, yb, cy = A[1], A[1] + AB[1], C[1][None]
+    crosses = (ya > cy) != (yb > cy)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_at = A[0] + (cy - ya) * AB[0] / AB[1]
+    inside = np.sum(crosses & (x_at > C[0][None]), axis=0) % 2 == 1
+    return np.where(inside, 0.0, dist)
+
+
 def polygon_distance(V: np.ndarray, c: np.ndarray) -> float:
     """Distance from point c to the closed polygon V (2xN); 0 when c is inside (even-odd rule)."""
-    A = V
-    B = np.roll(V, -1, axis=1)
-    AB = B - A
-    t = np.clip(np.sum((c[:, None] - A) * AB, axis=0) / np.maximum(np.sum(AB * AB, axis=0), 1e-18), 0, 1)
-    closest = A + AB * t
-    dist = float(np.min(np.hypot(*(closest - c[:, None]))))
-    # even-odd ray cast to +x
-    ya, yb = A[1], B[1]
-    crosses = (ya > c[1]) != (yb > c[1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_at = A[0] + (c[1] - ya) * (B[0] - A[0]) / (yb - ya)
-    inside = int(np.sum(crosses & (x_at > c[0]))) % 2 == 1
-    return 0.0 if inside else dist
+    return float(polygon_distances(V, np.asarray(c, float).reshape(2, 1))[0])
 
 
 class RunMetrics:
@@ -74,7 +78,7 @@ class RunMetrics:
                 dvo = np.hypot(Pv[0][:, None] - Q[0][None], Pv[1][:, None] - Q[1][None])
                 self._min("virtual_obstacle", dvo)
                 self.violations["virtual_obstacle"] += int(np.any(dvo < D[None] - VIOLATION_TOL))
-            dpoly = np.array([polygon_distance(P, Q[:, j]) for j in range(Q.shape[1])])
+            dpoly = polygon_distances(P, Q)
             self._min("polygon_obstacle", dpoly)
             contact_oo = bool(np.any(dpoly < r))
         if physics_contacts is not None:
