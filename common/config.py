@@ -459,6 +459,7 @@ class ProcessSpec:
     backoff_cap_s: float = 8.0
     required: bool = False  # the run cannot go on without it (the world: it is the clock)
     wait: bool = True  # the world waits for its token before tick 0 (false: an observer, e.g. a monitor)
+    rt_priority: int = 0  # 1..99: run under SCHED_FIFO at this priority (where the OS allows); 0: normal
 
 
 @dataclass(frozen=True)
@@ -533,7 +534,8 @@ def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
             max_restarts=pr.num("max_restarts", 3, lo=0, integer=True),
             backoff_s=pr.num("backoff_s", 0.5, lo=0.0),
             backoff_cap_s=pr.num("backoff_cap_s", 8.0, lo=0.0),
-            required=pr.boolean("required", False), wait=pr.boolean("wait", True)))
+            required=pr.boolean("required", False), wait=pr.boolean("wait", True),
+            rt_priority=int(pr.num("rt_priority", 0, lo=0, hi=99, integer=True))))
         pr.check_unknown()
     r.check_unknown()
     if not any(sp.name == "world" for sp in specs):

@@ -23,7 +23,33 @@ from common.config import ConfigError, Scenario, load_scenario
 
 ENV_RUN_DIR = "FLEXFORM_RUN_DIR"
 ENV_PROFILE = "FLEXFORM_PROFILE"  # a folder: each node writes <service module>-<pid>.prof there
+ENV_RT_PRIORITY = "FLEXFORM_RT_PRIORITY"  # 1..99: run under SCHED_FIFO (the stack's rt_priority)
 EXIT_BAD_INPUT = 2
+SCHED = "normal"  # this process's scheduling, as set by run(): "normal", "fifo:<p>" or why not
+
+
+def apply_rt_priority(value: str | None) -> str:
+    """SCHED_FIFO at priority ``value`` (1..99) for this process; what was done, for its log.
+
+    Called before the node starts any thread, so every thread it starts later (Zenoh's
+    too) inherits the policy (SCHED_RESET_ON_FORK would reset the threads too: the kernel
+    treats a new thread like a fork here, and a FIFO main thread alone measured no gain).
+    Without the privilege (CAP_SYS_NICE or an rtprio limit) the node runs at normal priority
+    and says so. ValueError if value is not an integer in 1..99.
+    """
+    if not value:
+        return "normal"
+    try:
+        prio = int(value)
+    except ValueError:
+        prio = 0
+    if not 1 <= prio <= 99:
+        raise ValueError(f"{ENV_RT_PRIORITY}={value!r}: expected an integer priority in 1..99")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except OSError as e:
+        return f"normal (SCHED_FIFO {prio} refused: {e.strerror})"
+    return f"fifo:{prio}"
 
 
 def run(module: str, name: str) -> NoReturn:
@@ -37,6 +63,12 @@ def run(module: str, name: str) -> NoReturn:
     # `kill -USR1 PID`: every thread's Python stack into the node's log (the supervisor does it
     # to a node that is not ready in time or whose run stalled)
     faulthandler.register(signal.SIGUSR1, all_threads=True)
+    global SCHED
+    try:
+        SCHED = apply_rt_priority(os.environ.get(ENV_RT_PRIORITY))
+    except ValueError as e:
+        sys.stderr.write(f"{name}: error: {e}\n")
+        sys.exit(EXIT_BAD_INPUT)
     import importlib
 
     main: Callable[[], int] = importlib.import_module(module).main
@@ -82,7 +114,9 @@ def setup_logging(service: str) -> logging.Logger:
     """One line per event, service first, key=value (the supervisor keeps the file)."""
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"%(asctime)s service={service} level=%(levelname)s %(message)s")
-    return logging.getLogger(f"flexform.{service}")
+    log = logging.getLogger(f"flexform.{service}")
+    (log.warning if SCHED.startswith("normal (") else log.info)("event=sched policy=%r", SCHED)
+    return log
 
 
 def load_or_exit(args: argparse.Namespace, service: str) -> Scenario:
@@ -114,7 +148,7 @@ class StatsFile:
         if self.path is None or (not force and now - self.last < self.period):
             return
         self.last = now
-        data = {**build(), "cpu_s": round(time.process_time(), 3), "pid": os.getpid()}
+        data = {**build(), "cpu_s": round(time.process_time(), 3), "pid": os.getpid(), "sched": SCHED}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".tmp")
         tmp.write_text(json.dumps(data))

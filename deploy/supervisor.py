@@ -28,6 +28,7 @@ import numpy as np
 
 from common.config import ProcessSpec, Scenario, Stack
 from common.metrics import RunMetrics, tick_stats
+from common.node import ENV_RT_PRIORITY
 from tools.sim import SCHEMA_VERSION
 
 EXIT_OK, EXIT_UNSAFE, EXIT_BAD_INPUT, EXIT_SERVICE_FAILED = 0, 1, 2, 3
@@ -59,6 +60,8 @@ class Child:
     pids: list[int] = field(default_factory=list)
 
     def start(self, env: dict) -> None:
+        if self.spec.rt_priority:
+            env = {**env, ENV_RT_PRIORITY: str(self.spec.rt_priority)}
         log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT, env=env,
                                      start_new_session=True, cwd=os.getcwd())
@@ -110,6 +113,7 @@ class Supervisor:
         for var in BLAS_THREAD_VARS:  # each node does small linear algebra on 2 cores: BLAS worker
             self.env.setdefault(var, "1")  # threads only spin and steal CPU from the other nodes
         self.env.pop("FLEXFORM_FAULTS", None)  # only --faults decides, never a stray environment
+        self.env.pop(ENV_RT_PRIORITY, None)  # only the stack file's rt_priority decides
         if faults is not None:
             self.env["FLEXFORM_FAULTS"] = str(Path(faults).resolve())
         self.interrupted = False
@@ -404,7 +408,8 @@ class Books:
             "stack": {
                 "services": {c.name: {"restarts": c.restarts, "pids": c.pids,
                                       "rejected": int(sum(stats.get(c.name, {}).get("rejected", {}).values())),
-                                      "cpu_s": stats.get(c.name, {}).get("cpu_s")}
+                                      "cpu_s": stats.get(c.name, {}).get("cpu_s"),
+                                      "sched": stats.get(c.name, {}).get("sched")}
                              for c in sup.children},
                 "restarts": sum(c.restarts for c in sup.children),
                 "rejected": int(sum(sum(v.get("rejected", {}).values()) for v in stats.values())),

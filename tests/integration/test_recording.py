@@ -183,7 +183,8 @@ def test_replay_then_record_gives_the_same_report(recorded, tmp_path):
 
 
 def test_kill_9_of_the_recorder_loses_at_most_a_second(tmp_path):
-    up, sc, stack = run_with_recorder(tmp_path, 6.0, "t-rec-kill")
+    # long enough that the restarted recorder joins well before the end, also at 3x real time
+    up, sc, stack = run_with_recorder(tmp_path, 15.0, "t-rec-kill")
     run = tmp_path / "run"
     try:
         up.wait_log(r"event=ready service=controller", 90)
@@ -205,7 +206,7 @@ def test_kill_9_of_the_recorder_loses_at_most_a_second(tmp_path):
     finally:
         up.close()
     assert not alive(victim)
-    assert s["t_end"] == pytest.approx(6.0), s  # the run went on to its end
+    assert s["t_end"] == pytest.approx(15.0), s  # the run went on to its end
     assert s["stack"]["services"]["recorder"]["restarts"] == 1
     first, second = segments(run)
     assert (first.name, second.name) == ("recording.mcap", "recording-1.mcap")

@@ -67,6 +67,8 @@ STACKS = [
     ("process_without_module", 'module = "services.world"\n', "", "module"),
     ("duplicate_service", 'name = "tracker"', 'name = "world"', "name"),
     ("bad_count", 'count = "robots"', "count = 3", "count"),
+    ("rt_priority_above_99", "rt_priority = 10", "rt_priority = 100", "rt_priority"),
+    ("rt_priority_not_a_number", "rt_priority = 10", 'rt_priority = "high"', "rt_priority"),
 ]
 STACKS = [(name, edit(STACK, (old, new)), f"process[{process_index(STACK, old)}].{fld}")
           for name, old, new, fld in STACKS]
