@@ -459,7 +459,7 @@ class ProcessSpec:
     backoff_cap_s: float = 8.0
     required: bool = False  # the run cannot go on without it (the world: it is the clock)
     wait: bool = True  # the world waits for its token before tick 0 (false: an observer, e.g. a monitor)
-    rt_priority: int = 0  # 1..99: run under SCHED_FIFO at this priority (where the OS allows); 0: normal
+    rt_priority: int = 0  # 1..99: run under SCHED_RR at this priority (where the OS allows); 0: normal
 
 
 @dataclass(frozen=True)

@@ -23,20 +23,30 @@ from common.config import ConfigError, Scenario, load_scenario
 
 ENV_RUN_DIR = "FLEXFORM_RUN_DIR"
 ENV_PROFILE = "FLEXFORM_PROFILE"  # a folder: each node writes <service module>-<pid>.prof there
-ENV_RT_PRIORITY = "FLEXFORM_RT_PRIORITY"  # 1..99: run under SCHED_FIFO (the stack's rt_priority)
+ENV_RT_PRIORITY = "FLEXFORM_RT_PRIORITY"  # 1..99: run under SCHED_RR (the stack's rt_priority)
 EXIT_BAD_INPUT = 2
-SCHED = "normal"  # this process's scheduling, as set by run(): "normal", "fifo:<p>" or why not
+SCHED = "normal"  # this process's scheduling, as set by run(): "normal", "rr:<p>" or why not
+
+
+def set_rt_priority(pid: int, prio: int) -> str:
+    """Put process pid (0: this one) under SCHED_RR at prio; returns "rr:<prio>" or why not.
+
+    Round-robin rather than FIFO: nodes at the same priority still share a core by time
+    slices if one of them computes for long (a node importing at start-up, a runaway loop).
+    Threads the process starts later (Zenoh's too) inherit the policy; threads that already
+    exist keep theirs, so call it before any are started. Without the privilege (root,
+    CAP_SYS_NICE or an rtprio limit, `ulimit -r`) the process stays at normal priority.
+    """
+    try:
+        os.sched_setscheduler(pid, os.SCHED_RR, os.sched_param(prio))
+    except OSError as e:
+        return f"normal (SCHED_RR {prio} refused: {e.strerror})"
+    return f"rr:{prio}"
 
 
 def apply_rt_priority(value: str | None) -> str:
-    """SCHED_FIFO at priority ``value`` (1..99) for this process; what was done, for its log.
-
-    Called before the node starts any thread, so every thread it starts later (Zenoh's
-    too) inherits the policy (SCHED_RESET_ON_FORK would reset the threads too: the kernel
-    treats a new thread like a fork here, and a FIFO main thread alone measured no gain).
-    Without the privilege (CAP_SYS_NICE or an rtprio limit) the node runs at normal priority
-    and says so. ValueError if value is not an integer in 1..99.
-    """
+    """This process under SCHED_RR at priority ``value`` (1..99, $FLEXFORM_RT_PRIORITY);
+    "normal" if unset. ValueError if value is not an integer in 1..99."""
     if not value:
         return "normal"
     try:
@@ -45,11 +55,7 @@ def apply_rt_priority(value: str | None) -> str:
         prio = 0
     if not 1 <= prio <= 99:
         raise ValueError(f"{ENV_RT_PRIORITY}={value!r}: expected an integer priority in 1..99")
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-    except OSError as e:
-        return f"normal (SCHED_FIFO {prio} refused: {e.strerror})"
-    return f"fifo:{prio}"
+    return set_rt_priority(0, prio)
 
 
 def run(module: str, name: str) -> NoReturn:

@@ -28,7 +28,7 @@ import numpy as np
 
 from common.config import ProcessSpec, Scenario, Stack
 from common.metrics import RunMetrics, tick_stats
-from common.node import ENV_RT_PRIORITY
+from common.node import ENV_RT_PRIORITY, set_rt_priority
 from tools.sim import SCHEMA_VERSION
 
 EXIT_OK, EXIT_UNSAFE, EXIT_BAD_INPUT, EXIT_SERVICE_FAILED = 0, 1, 2, 3
@@ -59,14 +59,21 @@ class Child:
     next_start: float = 0.0  # monotonic time of a pending restart
     pids: list[int] = field(default_factory=list)
 
-    def start(self, env: dict) -> None:
-        if self.spec.rt_priority:
-            env = {**env, ENV_RT_PRIORITY: str(self.spec.rt_priority)}
+    def start(self, env: dict) -> str:
+        """Spawn it; returns its scheduling ("normal", "rr:<p>" or why not)."""
+        prio = self.spec.rt_priority
+        if prio:
+            env = {**env, ENV_RT_PRIORITY: str(prio)}
         log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT, env=env,
                                      start_new_session=True, cwd=os.getcwd())
         log.close()
         self.pids.append(self.proc.pid)
+        # At once, while it is still starting Python: a node that imports at normal priority
+        # behind a lockstep chain at real-time priority gets almost no CPU (measured: a restarted
+        # controller took 2.7 s to start instead of 0.5). The node sets it again itself (a no-op
+        # here), which also covers nodes started by other means.
+        return set_rt_priority(self.proc.pid, prio) if prio else "normal"
 
     @property
     def running(self) -> bool:
@@ -181,8 +188,8 @@ class Supervisor:
 
     def _start_all(self, alive) -> bool:
         for c in self.children:
-            c.start(self.env)
-            self.say(f"event=spawn service={c.name} pid={c.proc.pid}")
+            sched = c.start(self.env)
+            self.say(f"event=spawn service={c.name} pid={c.proc.pid} sched={sched!r}")
             deadline = time.monotonic() + self.stack.readiness_timeout
             while c.name not in alive.alive:
                 if self.interrupted or not c.running or time.monotonic() > deadline:
@@ -229,8 +236,9 @@ class Supervisor:
             if c.next_start:
                 if now >= c.next_start:
                     c.next_start = 0.0
-                    c.start(self.env)
-                    self.say(f"event=restart service={c.name} pid={c.proc.pid} restarts={c.restarts}")
+                    sched = c.start(self.env)
+                    self.say(f"event=restart service={c.name} pid={c.proc.pid} restarts={c.restarts} "
+                             f"sched={sched!r}")
                 continue
             code = c.proc.poll()
             spec = c.spec

@@ -44,10 +44,10 @@ def test_paper_s1_through_the_stack(tmp_path):
     assert len(set(pids.values())) == len(services)
     assert set(s["stack"]["services"]) == set(services)
     assert s["stack"]["restarts"] == 0 and s["stack"]["rejected"] == 0
-    # the control chain under SCHED_FIFO 10 where the OS allows it (else a stated refusal), the
+    # the control chain under SCHED_RR 10 where the OS allows it (else a stated refusal), the
     # recorder at normal priority
     for name, svc in s["stack"]["services"].items():
-        want = "normal" if name == "recorder" else "fifo:10"
+        want = "normal" if name == "recorder" else "rr:10"
         assert svc["sched"] == want or (want != "normal" and svc["sched"].startswith("normal (")), (name, svc)
 
 

@@ -1,4 +1,4 @@
-"""common.node.apply_rt_priority: SCHED_FIFO for a node and every thread it starts, or a
+"""common.node.apply_rt_priority: SCHED_RR for a node and every thread it starts, or a
 stated refusal; bad values are errors. Each case runs in a child so pytest keeps its policy."""
 
 import os
@@ -22,12 +22,12 @@ print(got.split()[0], os.sched_getscheduler(0), seen["policy"], os.sched_getpara
 """
 
 
-def test_fifo_for_the_node_and_its_later_threads_or_a_stated_refusal():
+def test_rr_for_the_node_and_its_later_threads_or_a_stated_refusal():
     out = subprocess.run([sys.executable, "-c", CHILD, "7"], cwd=REPO, capture_output=True, text=True,
                          check=True, timeout=60).stdout.split()
     said, main, thread, prio = out[0], int(out[1]), int(out[2]), int(out[3])
-    if said == "fifo:7":
-        assert main == thread == os.SCHED_FIFO and prio == 7
+    if said == "rr:7":
+        assert main == thread == os.SCHED_RR and prio == 7
     else:  # no privilege here: normal priority, and it says so
         assert said == "normal" and main == thread == os.SCHED_OTHER
 
