@@ -49,6 +49,14 @@ def predict_state(p, v, u_last, ticks: int, hold: int, alpha: float, dt: float):
     return p, v
 
 
+def median_ticks(ticks) -> int:
+    """int(np.median(ticks)) for non-negative integers, without numpy's ~40 us per call
+    (a fifth of the controller's own CPU per tick when it was np.median)."""
+    s = sorted(ticks)
+    n = len(s)
+    return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) // 2
+
+
 def obstacles_from_tracks(msg: Tracks | None, extra_s: float) -> Obstacles:
     """Tracks as the controller should see them `extra_s` seconds after the message's tick.
 
@@ -153,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
             # computed now acts L ticks later, so plan for the state at K + L; at tick j the robots
             # apply the command sent for j - L.
             latency.append(K - max(s.tick for s in states.values()))
-            L = min(int(np.median(latency)), args.cmd_timeout - 1)
+            L = min(median_ticks(latency), args.cmd_timeout - 1)
             P, Pdot = np.zeros((2, n)), np.zeros((2, n))
             nan = np.full((2, n), np.nan)
             for i, s in states.items():

@@ -7,7 +7,7 @@ import pytest
 
 from common.braking import braking_distance
 from common.messages import Track, Tracks
-from services.controller.node import obstacles_from_tracks, predict_state
+from services.controller.node import median_ticks, obstacles_from_tracks, predict_state
 
 DT, ALPHA = 0.01, 5.0
 
@@ -64,3 +64,11 @@ def test_stale_tracks_are_extrapolated_and_inflated_by_what_they_could_have_move
     static = obstacles_from_tracks(tracks((0.0, 0.0), age=0.5), 0.3)
     assert np.allclose(static.inflate, 0.0)  # a still obstacle grows only with its uncertainty
     assert obstacles_from_tracks(tracks((3.0, 0.0)), 60.0).inflate[0] == 2.0  # capped
+
+
+def test_median_ticks_is_numpys_median_truncated():
+    rng = np.random.default_rng(5)
+    for n in range(1, 60):
+        x = rng.integers(0, 8, n).tolist()
+        assert median_ticks(x) == int(np.median(x)), x
+    assert median_ticks([0, 3]) == 1 and median_ticks([2]) == 2
