@@ -25,5 +25,10 @@ def summary_table(s: dict) -> str:
                   f"restarts={st['restarts']}  rejected={st['rejected']}  "
                   f"state->cmd p50={f(st['state_to_cmd_ms']['p50'])} ms p99={f(st['state_to_cmd_ms']['p99'])} ms"),
     ]
+    sched = {}  # "rr:10": [world, driver-0, ...]; one line, so a refused priority is seen
+    for name, svc in st.get("services", {}).items():
+        sched.setdefault(svc.get("sched") or "unknown", []).append(name)
+    if sched:
+        rows.append(("scheduling", "  ".join(f"{k}: {', '.join(v)}" for k, v in sched.items())))
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
