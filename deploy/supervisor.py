@@ -35,8 +35,8 @@ EXIT_OK, EXIT_UNSAFE, EXIT_BAD_INPUT, EXIT_SERVICE_FAILED = 0, 1, 2, 3
 STOP_GRACE_S = 5.0
 # The supervisor keeps its books in batches, one wake-up per period instead of two per tick
 # (truth + status): it is a ninth process on the run's CPUs. Measured on paper-s1 lockstep:
-# its CPU 3.4 -> 2.5 s of a 21 s run. The books are decided from message content, so batching changes
-# no result; a run's end is noticed at most one period late.
+# its CPU 3.4 -> 2.5 s of a 21 s run. The books are decided from message content, so
+# batching changes no result; a run's end is noticed at most one period late.
 SUPERVISE_PERIOD_S = 0.02
 
 BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
