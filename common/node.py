@@ -37,6 +37,8 @@ def set_rt_priority(pid: int, prio: int) -> str:
     exist keep theirs, so call it before any are started. Without the privilege (root,
     CAP_SYS_NICE or an rtprio limit, `ulimit -r`) the process stays at normal priority.
     """
+    if not hasattr(os, "sched_setscheduler"):  # macOS, Windows
+        return "normal (no SCHED_RR on this OS)"
     try:
         os.sched_setscheduler(pid, os.SCHED_RR, os.sched_param(prio))
     except OSError as e:

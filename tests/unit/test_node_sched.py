@@ -48,3 +48,8 @@ def test_a_node_given_a_bad_priority_exits_2_naming_it():
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert ENV_RT_PRIORITY in r.stderr and "1..99" in r.stderr
+
+
+def test_an_os_without_real_time_scheduling_runs_normally(monkeypatch):
+    monkeypatch.delattr(os, "sched_setscheduler")
+    assert apply_rt_priority("10") == "normal (no SCHED_RR on this OS)"
