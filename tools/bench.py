@@ -92,6 +92,11 @@ def cpu_per_tick(summary: dict) -> dict[str, float]:
             if svc.get("cpu_s") is not None}
 
 
+def scheduling(summary: dict) -> dict[str, str | None]:
+    """Each node's scheduling ("rr:10", or "normal (... refused ...)"): the figures depend on it."""
+    return {name: svc.get("sched") for name, svc in summary["stack"]["services"].items()}
+
+
 def run_stack(scenario: str, *extra: str) -> dict:
     """One `flexform up` in a fresh run folder; returns its summary."""
     import subprocess
@@ -130,7 +135,7 @@ def stack_records(quick: bool = False) -> list[dict]:
                         "lockstep_rtf": st["realtime_factor"], "wall_s": st["wall_s"], "t_end": s["t_end"],
                         "reached": s["reached"], "hops_ms": st.get("hops_ms"),
                         "lockstep_rtf_runs": [r["stack"]["realtime_factor"] for r in runs[name]],
-                        "cpu_ms_per_tick": cpu_per_tick(s),
+                        "cpu_ms_per_tick": cpu_per_tick(s), "sched": scheduling(s),
                         "state_to_cmd_ms_p50": st["state_to_cmd_ms"]["p50"],
                         "state_to_cmd_ms_p99": st["state_to_cmd_ms"]["p99"]})
         print(_stack_row(records[-1]), flush=True)
@@ -144,7 +149,8 @@ def stack_records(quick: bool = False) -> list[dict]:
                     "lockstep_rtf": None, "realtime_factor": st["realtime_factor"], "reached": s["reached"],
                     "state_to_cmd_ms_p50": st["state_to_cmd_ms"]["p50"],
                     "state_to_cmd_ms_p99": st["state_to_cmd_ms"]["p99"],
-                    "deadline_misses": st["deadline_misses"], "hops_ms": st.get("hops_ms")})
+                    "deadline_misses": st["deadline_misses"], "hops_ms": st.get("hops_ms"),
+                    "sched": scheduling(s)})
     print(_stack_row(records[-1]), flush=True)
     return records
 

@@ -1,0 +1,36 @@
+"""`flexform bench stack --quick`: the JSON records carry the fields issue 3 asks for.
+
+A smoke test of the tool on 3 s runs of the real stack; the figures themselves are
+benchmarks (docs/benchmarks.md), never asserted here.
+"""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from .stack_util import ROOT
+
+pytestmark = pytest.mark.timeout(400)
+
+
+def test_bench_stack_writes_the_fields_the_issue_asks_for(tmp_path):
+    out = tmp_path / "bench.json"
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "bench", "stack", "--quick", "--json", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=380)
+    assert r.returncode == 0, r.stderr[-2000:]
+    records = {rec["name"]: rec for rec in json.loads(out.read_text())}
+    assert set(records) == {"paper-s1/lockstep", "paper-s1/lockstep-no-recorder", "paper-s1/realtime"}
+    for rec in records.values():
+        assert {"name", "lockstep_rtf", "state_to_cmd_ms_p50", "state_to_cmd_ms_p99", "machine", "sched"} <= set(rec)
+        assert rec["reached"] in (True, False) and rec["state_to_cmd_ms_p99"] >= rec["state_to_cmd_ms_p50"] > 0
+        assert set(rec["sched"]) >= {"world", "controller", "tracker", "driver-0"}
+    for name in ("paper-s1/lockstep", "paper-s1/lockstep-no-recorder"):
+        rec = records[name]
+        assert rec["lockstep_rtf"] > 0 and len(rec["lockstep_rtf_runs"]) == 1
+        assert set(rec["hops_ms"]) >= {"world->driver", "driver->controller", "controller->driver", "driver->world"}
+    assert "recorder" in records["paper-s1/lockstep"]["sched"]
+    assert "recorder" not in records["paper-s1/lockstep-no-recorder"]["sched"]
+    assert records["paper-s1/realtime"]["lockstep_rtf"] is None
+    assert "recorder cost:" in r.stdout
