@@ -172,7 +172,9 @@ def test_garbage_is_counted_per_key_logged_rate_limited_and_never_raised(net, sp
     assert counters["rejected"] == {key: n_garbage}
     assert counters["received"] == {key: n_garbage + 1}
     lines = [ln for ln in read(child.err).splitlines() if "event=rejected" in ln]
-    assert 1 <= len(lines) <= 3, lines  # rate-limited: the counter, not the log, is exact
+    # 40 rejections within about a second: logged at most once per REJECT_LOG_PERIOD (1 s), so
+    # 1-3 lines, not 40 (a flood of garbage must not flood the log); the counter above is exact
+    assert 1 <= len(lines) <= 3, lines
     assert lines[0].startswith("service=echo event=rejected key=" + key)
 
 
