@@ -89,9 +89,48 @@ def deliver_now(key: str, msg: Message, now: float) -> list[tuple[float, Message
     return [(now, msg)]
 
 
+class Wake:
+    """A flag the node loop sleeps on until Zenoh's thread (or a signal) raises it.
+
+    threading.Event's semantics on one bare lock (held = not raised): raising and sleeping
+    are single C calls, where Event runs a Condition in Python on both threads. A small
+    gain (paper-s1 lockstep, 3 alternating pairs: 3.07/3.04/3.06 -> 3.07/3.11/3.09), on
+    every message every node receives.
+    """
+
+    __slots__ = ("_lock",)
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._lock.acquire()
+
+    def set(self) -> None:
+        try:
+            self._lock.release()
+        except RuntimeError:  # already raised
+            pass
+
+    def clear(self) -> None:
+        self._lock.acquire(blocking=False)
+
+    def is_set(self) -> bool:
+        return not self._lock.locked()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Sleep until raised or timeout s (None: forever); True if raised. Stays raised."""
+        if not self._lock.acquire(timeout=-1 if timeout is None else max(timeout, 0.0)):
+            return False
+        self.set()
+        return True
+
+
 class Delivery(NamedTuple):
     key: str
     msg: Message
+
+
+def _tick_of(d: Delivery) -> int:
+    return d.msg.tick
 
 
 class Publisher:
@@ -173,6 +212,8 @@ class Subscription:
         self._bus._wake.set()
 
     def _take(self) -> list[tuple[str, bytes]]:
+        if not (self._fifo or self._latest):  # the usual poll: nothing new, no lock needed
+            return []  # (a sample pushed meanwhile raises the bus's wake flag: polled again)
         with self._lock:
             raw = list(self._fifo) if not self.latest_only else list(self._latest.items())
             self._fifo.clear()
@@ -277,7 +318,7 @@ class Bus:
         self.rejected: dict[str, int] = {}  # failed decode/validation, per key (node thread)
         self._filter: ReceiveFilter = self._fault_filter if self.faults else deliver_now
         self._clock: float | None = None
-        self._wake = threading.Event()
+        self._wake = Wake()
         self._stop = threading.Event()
         self._presence = threading.Event()  # a liveliness token came or went
         self._count_lock = threading.Lock()
@@ -392,8 +433,10 @@ class Bus:
         self._poll_admin()
         decoded = [sub._ingest() for sub in self._subs]  # first every arrival: it moves the clock
         now = self.now()
-        out = [d for sub, dec in zip(self._subs, decoded, strict=True) for d in sub._deliver(dec, now)]
-        out.sort(key=lambda d: d.msg.tick)  # stable: arrival order within a tick
+        out = [d for sub, dec in zip(self._subs, decoded, strict=True) if dec or sub._held
+               for d in sub._deliver(dec, now)]
+        if len(out) > 1:
+            out.sort(key=_tick_of)  # stable: arrival order within a tick
         return out
 
     def recv(self, timeout: float | None = None) -> list[Delivery]:
