@@ -48,17 +48,35 @@ class StateReport:
     robot: int
     tick: int
     t: float
-    p: np.ndarray  # (2,) position [m]
-    v: np.ndarray  # (2,) velocity [m/s]
+    p: tuple[float, float]  # position [m]
+    v: tuple[float, float]  # velocity [m/s]
 
 
-def _vec2(x) -> np.ndarray | None:
-    """x as a float (2,) array, or None if it is not two numbers."""
+_SEQUENCES = (tuple, list)
+
+
+def _vec2(x) -> tuple[float, float] | None:
+    """x as two floats, or None if it is not two numbers (numpy's conversion rules)."""
+    # Fast path for what the bus delivers (msgspec decodes a Vec2 to a tuple of floats):
+    # per tick, numpy on a 2-vector costs more than the rest of the driver's work.
+    if type(x) in _SEQUENCES and len(x) == 2:
+        a, b = x
+        if type(a) is float and type(b) is float:
+            return a, b
     try:
         a = np.asarray(x, dtype=float)
     except (TypeError, ValueError):
         return None
-    return a.copy() if a.shape == (2,) else None
+    return (float(a[0]), float(a[1])) if a.shape == (2,) else None
+
+
+def _finite2(a: tuple[float, float]) -> bool:
+    return math.isfinite(a[0]) and math.isfinite(a[1])
+
+
+def _is_int(x) -> bool:
+    """An integer, bools excluded (numpy integers count)."""
+    return type(x) is int or (not isinstance(x, bool) and isinstance(x, Integral))
 
 
 class DriverCore:
@@ -82,7 +100,7 @@ class DriverCore:
 
         self.odom: StateReport | None = None  # newest odometry
         self.cmd_key: tuple[int, int] | None = None  # (tick, seq) of the last accepted command
-        self.cmd_u: np.ndarray | None = None  # its saturated acceleration
+        self.cmd_u: tuple[float, float] | None = None  # its saturated acceleration
         self.cmd_stamp: float | None = None  # its time on the watchdog clock
 
         self.accepted = 0
@@ -104,7 +122,7 @@ class DriverCore:
         if p2 is None or v2 is None:
             self.odom_rejected["bad_shape"] += 1
             return None
-        if not (np.all(np.isfinite(p2)) and np.all(np.isfinite(v2)) and math.isfinite(t)):
+        if not (_finite2(p2) and _finite2(v2) and math.isfinite(t)):
             self.odom_rejected["non_finite"] += 1
             return None
         if self.odom is not None and tick <= self.odom.tick:
@@ -125,39 +143,40 @@ class DriverCore:
         """
         if self.realtime and now is None:
             raise ValueError(f"driver {self.robot}: realtime on_cmd needs now= (receive time, s)")
-        reason = self._check_cmd(tick, seq, u)
+        reason, u2 = self._check_cmd(tick, seq, u)
         if reason is not None:
             self.rejected[reason] += 1
             return False, reason
-        u2 = _vec2(u)
-        us = np.clip(u2, -self.alpha, self.alpha)
+        alpha = self.alpha
+        us = (min(max(u2[0], -alpha), alpha), min(max(u2[1], -alpha), alpha))
         self.cmd_key = (int(tick), int(seq))
         self.cmd_u = us
         self.cmd_stamp = float(now) if self.realtime else int(tick)
         self.accepted += 1
-        if np.array_equal(us, u2):
+        if us == u2:
             return True, "ok"
         self.saturated += 1
         return True, "saturated"
 
-    def _check_cmd(self, tick, seq, u) -> str | None:
-        if any(isinstance(x, bool) or not isinstance(x, Integral) for x in (tick, seq)):
-            return "bad_header"
+    def _check_cmd(self, tick, seq, u) -> tuple[str | None, tuple[float, float] | None]:
+        """(rejection reason or None, u as two floats once its shape is known good)."""
+        if not (_is_int(tick) and _is_int(seq)):
+            return "bad_header", None
         u2 = _vec2(u)
         if u2 is None:
-            return "bad_shape"
-        if not np.all(np.isfinite(u2)):
-            return "non_finite"
+            return "bad_shape", None
+        if not _finite2(u2):
+            return "non_finite", u2
         if self.odom is None:
-            return "no_odom"  # nothing to check plausibility against; brake instead
+            return "no_odom", u2  # nothing to check plausibility against; brake instead
         if tick > self.odom.tick:
-            return "future"
+            return "future", u2
         key = (int(tick), int(seq))
         if self.cmd_key is not None and key <= self.cmd_key:
-            return "duplicate" if key == self.cmd_key else "stale"
+            return ("duplicate" if key == self.cmd_key else "stale"), u2
         if self.odom.tick - tick >= self.cmd_timeout_ticks:
-            return "expired"
-        return None
+            return "expired", u2
+        return None, u2
 
     # ------------------------------------------------------------------ output
 
@@ -177,7 +196,7 @@ class DriverCore:
         it there. Before any odometry the velocity is unknown and u = 0.
         """
         if self.fresh(now):
-            return self.cmd_u.copy(), False
+            return np.array(self.cmd_u), False  # a fresh array: the caller may change it
         self.braking_ticks += 1
         v = self.odom.v if self.odom is not None else np.full(2, np.nan)
         return brake(v, self.alpha, self.dt), True

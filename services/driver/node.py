@@ -13,6 +13,7 @@ import hashlib
 import os
 import time
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -22,7 +23,36 @@ from common.node import Hops, StatsFile, fault_counts, load_or_exit, node_parser
 from services.driver.core import DriverCore
 
 
-def percentiles(xs: list[float]) -> dict:
+class DigestChain:
+    """Running sha256 over repr(entry) of one stream, with its hexdigest after each entry.
+
+    Only the checkpoints of the last `keep` entries are ever read, once, at exit (the
+    supervisor compares runs up to their common end tick). So an entry stays raw while
+    it is in that window and is hashed as it leaves; `checkpoints()` replays the window.
+    Same values as hashing every entry at once, without a hexdigest per tick.
+    """
+
+    def __init__(self, keep: int):
+        self.keep = keep
+        self._before = hashlib.sha256()  # every entry older than the window
+        self._window: deque[tuple[int, tuple]] = deque()  # (tick, entry), oldest first
+
+    def add(self, tick: int, entry: tuple) -> None:
+        window = self._window
+        window.append((tick, entry))
+        if len(window) > self.keep:
+            self._before.update(repr(window.popleft()[1]).encode())
+
+    def checkpoints(self) -> dict[int, str]:
+        """tick -> hexdigest of the stream up to that tick's entry (its last, if several)."""
+        h, out = self._before.copy(), {}
+        for tick, entry in self._window:
+            h.update(repr(entry).encode())
+            out[tick] = h.hexdigest()
+        return out
+
+
+def percentiles(xs: Sequence[float]) -> dict:
     if not xs:
         return {"p50": None, "p99": None, "n": 0}
     a = np.asarray(xs)
@@ -40,47 +70,46 @@ def main(argv: list[str] | None = None) -> int:
     i = args.robot
     if not 0 <= i < sc.n:
         p.error(f"--robot {i} outside [0, {sc.n}) for scenario {sc.name}")
-    core = DriverCore(i, float(sc.alpha[i]), sc.dt, args.cmd_timeout, realtime=args.realtime)
+    realtime = args.realtime
+    core = DriverCore(i, float(sc.alpha[i]), sc.dt, args.cmd_timeout, realtime=realtime)
     stats = StatsFile(service)
-    latency_ms: list[float] = []
+    latency_ms: deque[float] = deque(maxlen=20000)
     hops = Hops()
-    sent_at: dict[int, float] = {}  # tick -> wall time state(tick) was published
+    sent_at: dict[int, float] = {}  # tick -> wall time state(tick) was published, oldest first
     # Running digests of what this robot reported and was told, checkpointed per tick, so
     # the supervisor can compare runs up to their common end tick (lockstep determinism).
-    chains = {"state": hashlib.sha256(), "cmd": hashlib.sha256()}
-    checkpoints = {k: deque(maxlen=3000) for k in chains}
-
-    def digest(stream: str, tick: int, data: tuple) -> None:
-        chains[stream].update(repr(data).encode())
-        checkpoints[stream].append((tick, chains[stream].hexdigest()))
+    chains = {"state": DigestChain(keep=3000), "cmd": DigestChain(keep=3000)}
+    state_chain, cmd_chain = chains["state"], chains["cmd"]
     with Bus(service, args.ns) as bus:
         def snapshot() -> dict:
             return {"service": service, **core.stats(), "rejected": dict(bus.rejected), "faults": fault_counts(bus),
-                    "state_to_cmd_ms": percentiles(latency_ms[-20000:]), "hops_ms": hops.summary()}
+                    "state_to_cmd_ms": percentiles(latency_ms), "hops_ms": hops.summary()}
 
         bus.install_signal_handlers()
         T = bus.topics
+        cmd_key = T.cmd(i)
         bus.subscribe(T.odom(i), Odom, n_robots=sc.n)
-        cmd_sub = bus.subscribe(T.cmd(i), Cmd, n_robots=sc.n)
+        cmd_sub = bus.subscribe(cmd_key, Cmd, n_robots=sc.n)
         pub_state = bus.publisher(T.state(i), State)
         pub_act = bus.publisher(T.actuation(i), Actuation)
         ctrl = bus.watch_alive("controller")
         bus.announce()
-        log.info("event=start pid=%d robot=%d mode=%s", os.getpid(), i, "realtime" if args.realtime else "lockstep")
+        log.info("event=start pid=%d robot=%d mode=%s", os.getpid(), i, "realtime" if realtime else "lockstep")
 
         def take_cmds(deliveries) -> None:
             now = time.monotonic()
             for _, m in deliveries:
                 hops.add("controller->driver", m.stamp_ns)
-                digest("cmd", m.tick, (m.tick, *m.u))
-                ok, reason = core.on_cmd(m.tick, m.seq, m.u, now=now if args.realtime else None)
-                if m.tick in sent_at:
-                    latency_ms.append((now - sent_at.pop(m.tick)) * 1e3)
-                if not ok and reason not in ("duplicate",):
+                cmd_chain.add(m.tick, (m.tick, *m.u))
+                ok, reason = core.on_cmd(m.tick, m.seq, m.u, now=now if realtime else None)
+                sent = sent_at.pop(m.tick, None)
+                if sent is not None:
+                    latency_ms.append((now - sent) * 1e3)
+                if not ok and reason != "duplicate":
                     log.info("event=cmd_rejected tick=%d reason=%s", m.tick, reason)
 
         def actuate(tick: int, t: float) -> None:
-            u, braking = core.actuation(time.monotonic() if args.realtime else tick)
+            u, braking = core.actuation(time.monotonic() if realtime else tick)
             pub_act.put(Actuation(tick=tick, t=t, robot=i, u=u.tolist(), braking=braking))
 
         last = None
@@ -89,38 +118,39 @@ def main(argv: list[str] | None = None) -> int:
             for _, m in bus.recv(timeout=0.2):
                 if isinstance(m, Cmd):
                     take_cmds([(None, m)])
-                    if args.realtime and last is not None:
+                    if realtime and last is not None:
                         actuate(last.tick, last.t)  # act on a new command at once
                     continue
                 hops.add("world->driver", m.stamp_ns)
                 if core.on_odom(m.tick, m.t, m.p, m.v) is None:
                     continue
                 last = m
-                if not args.realtime:
+                if not realtime:
                     bus.set_clock(m.tick)  # lockstep: the fault layer's delays count in ticks
                 pub_state.put(State(tick=m.tick, t=m.t, robot=i, p=m.p, v=m.v))
-                digest("state", m.tick, (m.tick, *m.p, *m.v))
-                sent_at[m.tick] = time.monotonic()
+                state_chain.add(m.tick, (m.tick, *m.p, *m.v))
+                now = time.monotonic()
+                sent_at[m.tick] = now
                 if len(sent_at) > 1000:
-                    sent_at.pop(min(sent_at))
-                if not args.realtime:
+                    del sent_at[next(iter(sent_at))]  # the oldest: odom ticks only increase
+                if not realtime:
                     if not seen_controller:
                         # At the start the controller's token may not have reached us yet: a
                         # lockstep run must not begin with this robot acting without commands.
                         seen_controller = ctrl.wait_for(["controller"], args.deadline)
-                    deadline = time.monotonic() + args.deadline
-                    resend = time.monotonic() + 1.0
-                    while (not bus.stopping and bus.last_tick.get(T.cmd(i), -1) < m.tick
+                        now = time.monotonic()
+                    deadline, resend = now + args.deadline, now + 1.0
+                    while (not bus.stopping and bus.last_tick.get(cmd_key, -1) < m.tick
                            and "controller" in ctrl.alive and time.monotonic() < deadline):
                         take_cmds(cmd_sub.recv(timeout=0.05))
                         if time.monotonic() > resend:  # a state lost to a link still coming up
                             pub_state.put(State(tick=m.tick, t=m.t, robot=i, p=m.p, v=m.v))
                             resend = time.monotonic() + 1.0
                     take_cmds(cmd_sub.poll())
-                    if bus.last_tick.get(T.cmd(i), -1) < m.tick:
+                    if bus.last_tick.get(cmd_key, -1) < m.tick:
                         log.warning("event=no_cmd tick=%d controller_alive=%s", m.tick, "controller" in ctrl.alive)
                 actuate(m.tick, m.t)
             stats.write(snapshot)
-        stats.write(lambda: {**snapshot(), "digest": {k: dict(v) for k, v in checkpoints.items()}}, force=True)
+        stats.write(lambda: {**snapshot(), "digest": {k: c.checkpoints() for k, c in chains.items()}}, force=True)
         log.info("event=stop %s", " ".join(f"{k}={v}" for k, v in core.stats().items()))
     return 0

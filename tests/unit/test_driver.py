@@ -217,3 +217,38 @@ def test_stats_are_flat_counters():
     c.actuation(20)
     assert c.stats() == {"accepted": 1, "saturated": 1, "braking_ticks": 1,
                          "rejected_duplicate": 1}
+
+
+# ---------------------------------------------------------------- input forms and the node's digest
+
+
+@pytest.mark.parametrize("form", [tuple, list, np.array, lambda x: [np.float64(a) for a in x]])
+def test_every_vector_form_gives_the_same_report_and_command(form):
+    c = DriverCore(0, ALPHA, DT)
+    rep = c.on_odom(1, 0.01, form([1.5, -0.0]), form([0.25, 3.0]))
+    assert (rep.p, rep.v) == ((1.5, 0.0), (0.25, 3.0))
+    assert all(type(x) is float for x in (*rep.p, *rep.v))
+    assert math.copysign(1.0, rep.p[1]) == -1.0  # -0.0 kept, as numpy keeps it
+    assert c.on_cmd(1, 0, form([7.0, -0.0])) == (True, "saturated")
+    u, braking = c.actuation(1)
+    assert u.dtype == float and u.shape == (2,) and not braking
+    assert u.tolist() == [ALPHA, 0.0] and math.copysign(1.0, u[1]) == -1.0
+
+
+def test_digest_chain_checkpoints_equal_an_eager_running_sha256():
+    """Same as hashing each entry at once and keeping (tick, hexdigest) for the last `keep`."""
+    import hashlib
+    from collections import deque
+
+    from services.driver.node import DigestChain
+
+    for n, keep in [(0, 5), (3, 5), (5, 5), (6, 5), (23, 5)]:
+        chain, eager, kept = DigestChain(keep=keep), hashlib.sha256(), deque(maxlen=keep)
+        for k in range(n):
+            tick = k // 2  # a tick may come twice (a resent command): the later one wins
+            entry = (tick, 0.1 * k, -1.0 / (k + 1))
+            chain.add(tick, entry)
+            eager.update(repr(entry).encode())
+            kept.append((tick, eager.hexdigest()))
+        got = chain.checkpoints()
+        assert got == dict(kept) and list(got) == list(dict(kept))
