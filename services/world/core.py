@@ -7,7 +7,8 @@ One control tick of scenario.dt runs as dt / 1 ms physics substeps (explicit spr
 them, see sheet.stability_number). Each substep reads every body in one batch call, computes
 the sheet's forces in numpy (sheet.SheetForces) and writes them in one batch call: a Python
 loop over bodies costs more than the physics. Obstacle states come from the scenario once per
-tick; inside a tick only moving obstacles are touched.
+tick; inside a tick only moving obstacles are touched. step() = advance() (physics, odometry,
+detections: what a lockstep tick waits for) + ground_truth() (for observers, after).
 """
 
 from __future__ import annotations
@@ -136,10 +137,13 @@ class World:
         self._force_buf = pb.Buffer()
         self._force_buf.set_float_buf(self._force)
         self._base = np.zeros(self._rows, np.complex128)  # actuation force, robot rows only
+        self._base_xy = self._base.view(np.float64).reshape(self._rows, 2)
+        self._alpha_lo = -self.alpha
         self._iu, self._ju = np.triu_indices(self.n, 1)
 
         self.applied = np.zeros((2, self.n))  # actuation the plant got last tick, noise included
         self.contact_ticks = dict.fromkeys(("robot_robot", "robot_obstacle", "object_obstacle"), 0)
+        self._truth_due = False  # a tick was stepped and its truth not yet counted
         self._read()
         self._detections = self._detect()
 
@@ -191,11 +195,25 @@ class World:
         return np.clip(-Pdot / self.dt, -self.alpha, self.alpha)
 
     def step(self, U: np.ndarray, present: np.ndarray | None = None) -> Truth:
-        """Apply actuation U (2 x N) for one tick; absent or non-finite robots brake."""
+        """Apply actuation U (2 x N) for one tick; absent or non-finite robots brake.
+
+        advance() then ground_truth(): the truth after the tick, counted in contact_ticks.
+        """
+        self.advance(U, present)
+        return self.ground_truth()
+
+    def advance(self, U: np.ndarray, present: np.ndarray | None = None) -> None:
+        """step() without the ground truth: physics, odometry and detections of the new tick.
+
+        What the lockstep loop waits for, so its truth (for observers) can come after the
+        odometry and detections are out: call ground_truth() before the next advance().
+        """
+        if self._truth_due:  # never skip a tick's contacts (a caller that did not ask)
+            self.ground_truth()
         U = np.asarray(U, dtype=float)
         if U.shape != (2, self.n):
             raise ValueError(f"actuation must be 2x{self.n}, got {U.shape}")
-        live = np.all(np.isfinite(U), axis=0)
+        live = np.isfinite(U).all(0)
         if present is not None:
             present = np.asarray(present, dtype=bool)
             if present.shape != (self.n,):
@@ -203,20 +221,18 @@ class World:
             live &= present
         # The actuator saturates at alpha_i; the noise is the plant's, so it hits braking too.
         # (Non-finite commands only sit in columns that are not live: the brake replaces them.)
-        u = np.minimum(np.maximum(U, -self.alpha), self.alpha)
+        u = np.minimum(np.maximum(U, self._alpha_lo), self.alpha)
         if not live.all():
             u = np.where(live, u, self.brake())
         noise = self._rng_act.uniform(-1.0, 1.0, (2, self.n)) * self._noise_scale
         self.applied = u + noise
-        base = self._base
-        base[self._robot_rows] = self.scenario.robot_mass * (self.applied[0]
-                                                             + 1j * self.applied[1])
+        self._base_xy[self._robot_rows] = (self.scenario.robot_mass * self.applied).T
 
         t0, h = self.t, self.h
         ends = [o.state((self.tick + 1) * self.dt) for o in self.scenario.obstacles]
         moving, exact, still = self._obstacle_paths(t0, ends)
-        space, forces, Z, F, force_buf = (self.space, self._forces, self._Z, self._force_c,
-                                          self._force_buf)
+        space, forces, Z, base, F = self.space, self._forces, self._Z, self._base, self._force_c
+        force_buf = self._force_buf
         for j in range(self.substeps):
             if j:
                 self._read()
@@ -236,9 +252,15 @@ class World:
         self._obstacle_states, self._C = ends, _centres(ends)
         self._read(check_order=True)
         self._detections = self._detect()
+        self._truth_due = True
+
+    def ground_truth(self) -> Truth:
+        """Truth at the current tick; the first call after a tick counts it in contact_ticks."""
         truth = self.truth()
-        for kind, count in truth.counts.items():
-            self.contact_ticks[kind] += count > 0
+        if self._truth_due:
+            self._truth_due = False
+            for kind, count in truth.counts.items():
+                self.contact_ticks[kind] += count > 0
         return truth
 
     def _obstacle_paths(self, t0: float, ends: list) -> tuple[list, list, list]:

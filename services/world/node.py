@@ -1,10 +1,12 @@
 """World node: the plant on the bus. The world is the clock.
 
-Lockstep tick k: publish clock(k), odom(i, k), detections(k), truth(k) (and the
-sheet every n ticks); wait until every live driver's actuation(k) has crossed
-Zenoh (or its token is gone, or the wall deadline passed: that robot brakes,
-its onboard watchdog); step the physics. Realtime: step on the wall clock with
-the newest actuation of each robot, braking robots whose actuation is stale.
+Lockstep tick k: publish detections(k) and odom(i, k) (what the tracker and the
+drivers wait for), then compute and publish what observers want: clock(k),
+truth(k), the sheet every n ticks, events; wait until every live driver's
+actuation(k) has crossed Zenoh (or its token is gone, or the wall deadline
+passed: that robot brakes, its onboard watchdog); step the physics. Realtime:
+step on the wall clock with the newest actuation of each robot, braking robots
+whose actuation is stale.
 """
 
 from __future__ import annotations
@@ -78,15 +80,14 @@ def main(argv: list[str] | None = None) -> int:
             # subscriptions are all up (measured: ~100 ms); a first tick sent into that gap is
             # lost and the run is no longer reproducible. Let the mesh settle first.
             time.sleep(args.settle)
-        driver_names = [f"driver-{i}" for i in range(n)]
-        act_keys = [T.actuation(i) for i in range(n)]
+        drivers = [(T.actuation(i), f"driver-{i}") for i in range(n)]  # (actuation key, token)
+        last_tick = bus.last_tick  # newest tick that crossed Zenoh per key (one dict, kept)
         U = np.zeros((2, n))
         got_tick = np.full(n, -1)  # tick of the newest actuation per robot
         got_at = np.zeros(n)  # wall time it arrived (realtime staleness)
         absent_ticks = 0
         late_ticks = 0  # realtime: ticks that started more than half a period late
         t_wall0 = time.monotonic()
-        tr = world.truth()
 
         hops = Hops()
 
@@ -107,11 +108,12 @@ def main(argv: list[str] | None = None) -> int:
             if not args.realtime:
                 bus.set_clock(k)  # lockstep: the fault layer's delays count in ticks
             P, Pdot = world.odom()
-            # the tick's critical path first (tracker, drivers), bookkeeping after
+            # the tick's critical path first (tracker, drivers); what observers want after it
             pub_det.put(Detections(tick=k, t=t, obstacles=[Detection(id=j, p=q.tolist(), r=r)
                                                              for j, q, r in world.detections()]))
             for i in range(n):
                 pub_odom[i].put(Odom(tick=k, t=t, robot=i, p=P[:, i].tolist(), v=Pdot[:, i].tolist()))
+            tr = world.ground_truth()
             pub_clock.put(Clock(tick=k, t=t, dt=dt))
             pub_truth.put(truth_msg(world, tr))
             if k % sc.sheet.publish_every == 0:
@@ -121,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
                                     strain_max=float(max(strain.max(), 0.0)), strains=strain.tolist()))
             if tr.contact:
                 pub_event.put(Event(tick=k, t=t, kind="contact", detail=str(tr.counts)))
+            stats.write(snapshot)  # the counters up to the last step, as before this tick's wait
             if args.realtime:
                 late_ticks += int(time.monotonic() - (t_wall0 + k * dt) > 0.5 * dt)
                 deadline = t_wall0 + (k + 1) * dt
@@ -132,19 +135,20 @@ def main(argv: list[str] | None = None) -> int:
                 deadline = time.monotonic() + args.deadline
                 while not bus.stopping:
                     take(act_sub.poll())
-                    present_now = alive.alive
-                    live = np.array([name in present_now for name in driver_names])
-                    arrived = np.array([bus.last_tick.get(key, -1) >= k for key in act_keys])
-                    if np.all(arrived | ~live) or time.monotonic() > deadline:
+                    # wait for the drivers whose actuation(k) has not crossed and that are alive
+                    waiting = [name for key, name in drivers if last_tick.get(key, -1) < k]
+                    if not waiting or time.monotonic() > deadline or alive.alive.isdisjoint(waiting):
                         break
                     take(act_sub.recv(timeout=min(0.05, max(deadline - time.monotonic(), 0.0))))
                 present = got_tick >= k
-                if not present.all():  # a lockstep run is no longer reproducible from its seed
-                    log.warning("event=robots_absent tick=%d robots=%s live=%s", k,
-                                np.flatnonzero(~present).tolist(), np.flatnonzero(live).tolist())
-            absent_ticks += int(np.sum(~present))
-            tr = world.step(U.copy(), present)
-            stats.write(snapshot)
+            absent = n - int(np.count_nonzero(present))
+            if absent and not args.realtime:  # a lockstep run is no longer reproducible from its seed
+                live = alive.alive
+                log.warning("event=robots_absent tick=%d robots=%s live=%s", k,
+                            np.flatnonzero(~present).tolist(),
+                            [i for i, (_, name) in enumerate(drivers) if name in live])
+            absent_ticks += absent
+            world.advance(U.copy(), present)
         stats.write(snapshot, force=True)
         log.info("event=stop tick=%d t=%.3f absent_robot_ticks=%d", world.tick, world.t, absent_ticks)
     return 0

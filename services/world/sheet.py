@@ -152,8 +152,9 @@ class SheetForces:
     Everything that does not change between substeps is built here once: gather and scatter
     indices, sag weights per row, the spring law's constants, buffers and views into them.
     At these sizes a numpy call costs more than its arithmetic, so a substep is a fixed run of
-    ~30 of them and no Python loop (complex numbers: fancy-indexing a 1-D complex array is ~6x
-    faster than rows of an n x 2 array).
+    ~25 of them and no Python loop (complex numbers: fancy-indexing a 1-D complex array is ~6x
+    faster than rows of an n x 2 array); even name lookups count, so every array a substep
+    touches is unpacked from one tuple.
     """
 
     def __init__(self, m: SheetModel, sheet: Sheet, particle_rows: np.ndarray,
@@ -164,43 +165,47 @@ class SheetForces:
         a, b = particle_rows[m.edges[:, 0]], particle_rows[m.edges[:, 1]]
         S = len(a)
         # One gather gives X_b, V_b, X_a, V_a for every spring s joining bodies a[s], b[s].
-        self._gather = np.concatenate([2 * b, 2 * b + 1, 2 * a, 2 * a + 1])
-        self._G = np.empty(4 * S, np.complex128)
-        self._D = np.empty(2 * S, np.complex128)  # [X_b - X_a, V_b - V_a]
+        gather = np.concatenate([2 * b, 2 * b + 1, 2 * a, 2 * a + 1])
+        G = np.empty(4 * S, np.complex128)
+        D = np.empty(2 * S, np.complex128)  # [X_b - X_a, V_b - V_a]
         # Force components [fx_0, fy_0, fx_1, ...] scatter to float slots 2 row, 2 row + 1.
-        self._scatter_a = np.stack([2 * a, 2 * a + 1], axis=1).ravel()
-        self._scatter_b = np.stack([2 * b, 2 * b + 1], axis=1).ravel()
+        scatter_a = np.stack([2 * a, 2 * a + 1], axis=1).ravel()
+        scatter_b = np.stack([2 * b, 2 * b + 1], axis=1).ravel()
         # The spring law per regime, row 0 taut and row 1 pushed in (module docstring):
         # tension = k (L - L_ref) + c dL/dt; row 1 holds L_slack - L, hence -k_compression.
+        # R = [L_rest, L, L_slack]: the lengths go in the middle, and [L, L_slack] - [L_rest, L]
+        # is both rows in one call.
         kt, kc, c = sheet.k_tension, sheet.k_compression, sheet.damping
-        self._L_ref = np.stack([m.L_rest, -m.L_slack])
-        self._k = np.repeat([[kt], [-kc]], S, axis=1)  # full size: a broadcast costs 2x here
-        self._c = np.repeat([[c], [c * (kc / kt)]], S, axis=1)
-        self._L = np.empty((2, S))  # [L, -L]
-        self._Q, self._on, self._cL = np.empty((2, S)), np.empty((2, S)), np.empty((2, S))
+        R = np.concatenate([m.L_rest, np.zeros(S), m.L_slack])
+        k = np.repeat([[kt], [-kc]], S, axis=1)  # full size: a broadcast costs 2x here
+        c = np.repeat([[c], [c * (kc / kt)]], S, axis=1)
+        Q, on, cL = np.empty((2, S)), np.empty((2, S)), np.empty((2, S))
         # Complex with a zero imaginary part: dividing or multiplying a complex array by these
         # is what numpy does with a real one after casting it, without the cast.
-        self._Lm, self._T = np.zeros(S, np.complex128), np.zeros(S, np.complex128)
-        self._n, self._f = np.empty(S, np.complex128), np.empty(S, np.complex128)
-        self._eps = np.full(S, 1e-12)  # floor under L (an array: faster than a scalar here)
+        Lm, T = np.zeros(S, np.complex128), np.zeros(S, np.complex128)
+        n, f = np.empty(S, np.complex128), np.empty(S, np.complex128)
+        eps = np.full(S, 1e-12)  # floor under L (an array: faster than a scalar here)
         N = len(robot_rows)
-        self._robot_gather = np.concatenate([2 * robot_rows, 2 * robot_rows + 1])  # X_r, V_r
-        self._PV = np.empty(2 * N, np.complex128)
+        robot_gather = np.concatenate([2 * robot_rows, 2 * robot_rows + 1])  # X_r, V_r
+        PV = np.empty(2 * N, np.complex128)
         # Sag weights per body row (complex, as numpy would cast them per call). Only free
         # particles feel the sag: robots and obstacles have none, grasped particles are robots.
-        self._W = np.zeros((n_rows, N), np.complex128)
-        self._W[particle_rows] = m.W_sag
-        self._no_sag = np.setdiff1d(np.arange(n_rows), np.setdiff1d(particle_rows, robot_rows))
+        W = np.zeros((n_rows, N), np.complex128)
+        W[particle_rows] = m.W_sag
+        no_sag = np.setdiff1d(np.arange(n_rows), np.setdiff1d(particle_rows, robot_rows))
         sag_k = np.array([[sheet.sag_stiffness], [sheet.sag_damping]], np.complex128)
-        self._sag_k = np.repeat(sag_k, n_rows, axis=1)  # full size, complex: no cast, no broadcast
-        self._E = np.empty((2, n_rows), np.complex128)  # [anchor - X, anchor velocity - V]
-        self._A = np.empty((2, n_rows), np.complex128)  # anchor position, velocity
-        self._sag = np.empty(n_rows, np.complex128)
+        sag_k = np.repeat(sag_k, n_rows, axis=1)  # full size, complex: no cast, no broadcast
+        E = np.empty((2, n_rows), np.complex128)  # [anchor - X, anchor velocity - V]
+        A = np.empty((2, n_rows), np.complex128)  # anchor position, velocity
+        sag = np.empty(n_rows, np.complex128)
         # Views made once: ~20 new views a substep cost about as much as three numpy calls.
-        G, D, L, Q, E, A, PV = self._G, self._D, self._L, self._Q, self._E, self._A, self._PV
-        self._views = (G[:2 * S], G[2 * S:], D[:S], D[S:], L[0], L[1], Q[0], Q[1],
-                       self._Lm.real, self._T.real, self._f.real, self._f.view(np.float64),
-                       E[0], E[1], A[0], A[1], PV[:N], PV[N:])
+        self._arrays = (
+            gather, G, G[:2 * S], G[2 * S:], D, D[:S], D[S:],
+            R[S:2 * S], R[S:].reshape(2, S), R[:2 * S].reshape(2, S), eps, Lm, Lm.real, n, f,
+            f.real, Q, Q[0], Q[1], on, k, c, cL, T, T.real, f.view(np.float64), scatter_a,
+            scatter_b, 2 * n_rows,
+            robot_gather, PV, PV[:N], PV[N:], W, A[0], A[1], E, E[0], E[1], sag_k, sag, no_sag)
+        self._z = self._zx = self._zv = None  # the caller's state and its [X], [V] views
 
     def __call__(self, Z: np.ndarray, base: np.ndarray, out: np.ndarray) -> np.ndarray:
         """out = base + spring + sag force on each body row, complex fx + i fy (n_rows,).
@@ -208,38 +213,40 @@ class SheetForces:
         base is the bodies' own force (the robots' actuation): it must be zero wherever the
         sag acts (free particles), so it takes the sag's place on the other rows.
         """
-        Gb, Ga, d, dV, L, L_neg, Q0, Q1, Lm, T, Ldot, f, E0, E1, A, Va, P, Pdot = self._views
-        Q, n, rows2 = self._Q, self._n, 2 * self.n_rows
-        Z.take(self._gather, out=self._G, mode="clip")  # indices in range: no check needed
-        np.subtract(Gb, Ga, self._D)
+        (gather, G, Gb, Ga, D, d, dV, L, L_hi, L_lo, eps, Lm, Lm_re, n, f, Ldot, Q, Q0, Q1,
+         on, k, c, cL, T, T_re, f_xy, scatter_a, scatter_b, rows2,
+         robot_gather, PV, P, Pdot, W, A, Va, E, E0, E1, sag_k, sag, no) = self._arrays
+        if Z is not self._z:  # the World passes the same array every substep
+            self._z, self._zx, self._zv = Z, Z[0::2], Z[1::2]
+        sub, mul, add = np.subtract, np.multiply, np.add
+        Z.take(gather, out=G, mode="clip")  # indices in range: no check needed
+        sub(Gb, Ga, D)
         np.abs(d, L)
-        np.negative(L, L_neg)
-        np.divide(d, np.maximum(L, self._eps, out=Lm), n)  # unit vector a -> b
-        np.multiply(np.conjugate(n, self._f), dV, self._f)  # real part: dL/dt
+        np.divide(d, np.maximum(L, eps, out=Lm_re), n)  # unit vector a -> b (divisor: Lm)
+        mul(np.conjugate(n, f), dV, f)  # real part: dL/dt
         # The law with its regime as a 0/1 factor. At most one row is 1 (L_rest >= L_slack),
         # so the sum over the rows is the law's value to the last bit. A slack spring
         # transmits nothing, damping included: a hanging sheet does not drag.
-        np.subtract(self._L, self._L_ref, Q)  # [stretch, -squeeze]
-        on = np.heaviside(Q, 0.0, self._on)
-        np.multiply(Q, self._k, Q)
-        np.add(Q, np.multiply(self._c, Ldot, self._cL), Q)
-        np.multiply(Q, on, Q)
-        np.add(Q0, Q1, T)  # tension
-        np.multiply(self._T, n, self._f)  # force on end a
-        F = np.bincount(self._scatter_a, f, rows2)
-        F -= np.bincount(self._scatter_b, f, rows2)
+        sub(L_hi, L_lo, Q)  # [stretch, -squeeze]
+        np.greater(Q, 0.0, on)  # heaviside(Q, 0), faster; for a NaN Q the product is NaN anyway
+        mul(Q, k, Q)
+        add(Q, mul(c, Ldot, cL), Q)
+        mul(Q, on, Q)
+        add(Q0, Q1, T_re)  # tension
+        mul(T, n, f)  # force on end a
+        F = np.bincount(scatter_a, f_xy, rows2)
+        F -= np.bincount(scatter_b, f_xy, rows2)
         # Sag: the pull of each particle toward its anchor W @ P (see sag_weights). Gravity
         # in the top view: a hanging sheet's projection stays between its grasp points instead
         # of drifting away when its springs are slack. No reaction on the robots (it goes out
         # of plane, into the grasp); grasped particles have a zero pull by construction.
-        Z.take(self._robot_gather, out=self._PV, mode="clip")
-        np.subtract(self._W.dot(P, A), Z[0::2], E0)
-        np.subtract(self._W.dot(Pdot, Va), Z[1::2], E1)
-        np.multiply(self._E, self._sag_k, self._E)
-        sag = np.add(E0, E1, self._sag)
-        no = self._no_sag
+        Z.take(robot_gather, out=PV, mode="clip")
+        sub(W.dot(P, A), self._zx, E0)
+        sub(W.dot(Pdot, Va), self._zv, E1)
+        mul(E, sag_k, E)
+        add(E0, E1, sag)
         sag[no] = base[no]
-        return np.add(F.view(np.complex128), sag, out)
+        return add(F.view(np.complex128), sag, out)
 
 
 def spring_lengths(X: np.ndarray, m: SheetModel) -> np.ndarray:

@@ -10,6 +10,7 @@ import pytest
 from common.config import ConfigError, Obstacle, load_scenario
 from services.world.core import World
 from services.world.sheet import (
+    SheetForces,
     build_sheet,
     points_in_triangles,
     segment_point_distance,
@@ -121,19 +122,21 @@ def test_pulled_past_the_rest_size_shows_strain():
     assert max(strain.max(), 0.0) == pytest.approx(truths[-1].max_strain)
 
 
-def test_batched_sheet_forces_follow_the_plain_spring_law_in_every_regime():
+@pytest.mark.parametrize("base, seed", [(S2, 4), (S2, 5), (S1, 6), (S1, 7)],
+                         ids=["s2-4", "s2-5", "s1-6", "s1-7"])
+def test_batched_sheet_forces_follow_the_plain_spring_law_in_every_regime(base, seed):
     # The substep's batched kernel against the law written spring by spring (sheet module
     # docstring) on a sheet driven into all three regimes, with sag and the robots' own force.
-    w = World(S2)
-    m, sh, rows = w.sheet, S2.sheet, w._particle_rows
-    rng = np.random.default_rng(4)
+    w = World(base)
+    m, sh, rows = w.sheet, base.sheet, w._particle_rows
+    rng = np.random.default_rng(seed)
     X0 = m.X0[:, 0] + 1j * m.X0[:, 1]
     Xp = X0 * rng.uniform(0.3, 8.0, len(X0))  # scale = 5: springs pushed, slack and taut
     Vp = rng.normal(0.0, 1.0, len(X0)) + 1j * rng.normal(0.0, 1.0, len(X0))
     Z = w._Z.copy()
     Z[2 * rows], Z[2 * rows + 1] = Xp, Vp
-    base = np.zeros(w._rows, complex)
-    base[w._robot_rows] = rng.normal(0.0, 1.0, S2.n) + 1j * rng.normal(0.0, 1.0, S2.n)
+    own = np.zeros(w._rows, complex)
+    own[w._robot_rows] = rng.normal(0.0, 1.0, base.n) + 1j * rng.normal(0.0, 1.0, base.n)
 
     e0, e1 = m.edges[:, 0], m.edges[:, 1]
     d = Xp[e1] - Xp[e0]
@@ -152,13 +155,20 @@ def test_batched_sheet_forces_follow_the_plain_spring_law_in_every_regime():
     P, Pdot = Xp[m.grasp], Vp[m.grasp]
     sag = sh.sag_stiffness * (m.W_sag @ P - Xp) + sh.sag_damping * (m.W_sag @ Pdot - Vp)
     sag[m.grasp] = 0.0  # no reaction on the robots
-    expect, tol = base.copy(), np.abs(base)
+    expect, tol = own.copy(), np.abs(own)
     expect[rows] += F + sag
     tol[rows] += size + np.abs(sag)
 
-    got = w._forces(Z, base, np.empty(w._rows, complex))
+    got = w._forces(Z, own, np.empty(w._rows, complex))
     assert np.all(np.abs(got - expect) <= 1e-12 * tol)  # a sum's rounding, body by body
-    assert np.count_nonzero(sag) == len(X0) - S2.n  # every free particle felt the sag
+    assert np.count_nonzero(sag) == len(X0) - base.n  # every free particle felt the sag
+    # The kernel keeps views of the state it was last given: another array is read, not those.
+    Z2 = Z.copy()
+    Z2[2 * rows] *= 1.01
+    fresh = SheetForces(m, sh, rows, w._robot_rows, w._rows)
+    moved = w._forces(Z2, own, np.empty(w._rows, complex))
+    assert np.array_equal(moved, fresh(Z2, own, np.empty(w._rows, complex)))
+    assert not np.array_equal(moved, got)
 
 
 # ---------------------------------------------------------------- (3) sheet-obstacle contact
@@ -284,6 +294,26 @@ def test_robot_obstacle_contact():
         assert d[0, 0] > touch - 0.01  # obstacles are solid for robots
         seen += (0, 0) in tr.robot_obstacle
     assert seen > 10 and all(o == 0 for _, o in tr.robot_obstacle)
+
+
+def test_advance_then_ground_truth_is_step_and_counts_each_tick_once():
+    # The node publishes odometry between the two halves; the plant must not notice.
+    U = np.zeros((2, S1.n))
+    U[0, 0] = 2.0  # robot 0 drives into robot 1: contacts to count
+    whole, split, lazy = World(S1), World(S1), World(S1)
+    for k in range(150):
+        tr = whole.step(U)
+        split.advance(U)
+        P, _ = split.odom()
+        assert np.array_equal(P, whole.odom()[0]) and split.tick == whole.tick
+        assert split.ground_truth() == tr == split.ground_truth()  # asked twice, counted once
+        lazy.advance(U)  # its truth never asked for: counted before the next tick anyway
+        if k % 3 == 0:
+            assert lazy.ground_truth() == tr
+    assert whole.contact_ticks["robot_robot"] > 10
+    assert split.contact_ticks == whole.contact_ticks
+    lazy.ground_truth()
+    assert lazy.contact_ticks == whole.contact_ticks
 
 
 # ---------------------------------------------------------------- (5) determinism
