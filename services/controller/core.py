@@ -77,6 +77,7 @@ class Controller:
         self.backend_name = backend
         self.qp = make_backend(backend, self.rows.M, self.alpha, cbf.slack_weight)
         self.box = np.concatenate((self.alpha, self.alpha))
+        self._neg_box = -self.box
         present = [(k, sl.start) for k, sl in self.rows.slices.items() if sl.stop > sl.start]
         self._kinds_present = [k for k, _ in present]
         self._kind_starts = np.array([st for _, st in present], dtype=np.intp)
@@ -110,17 +111,16 @@ class Controller:
         self.stats["ticks"] += 1
         u_f = np.ascontiguousarray(U_f).ravel()  # [U_x; U_y]
         fallback, infeasible, slack, solve_ms = "", False, 0.0, 0.0
-        min_h = {k: float("inf") for k in KINDS}
+        min_h = dict.fromkeys(KINDS, float("inf"))
         active: list[tuple[str, int, int]] = []
         if not np.isfinite(u_f).all():  # a non-finite P or Pdot makes U_f non-finite too
             u, fallback = None, "brake"
         elif not self.cbf.enabled:
-            u = np.minimum(np.maximum(u_f, -self.box), self.box)  # the box alone: the clipped U_f
+            u = np.minimum(np.maximum(u_f, self._neg_box), self.box)  # the box alone: the clipped U_f
         else:
             A, b, h, _, (c_x, c_y) = self.rows.build(P, Pdot, obstacles)
-            mins = np.minimum.reduceat(h, self._kind_starts)
-            for k, v in zip(self._kinds_present, mins, strict=True):
-                min_h[k] = float(v)
+            mins = np.minimum.reduceat(h, self._kind_starts).tolist()
+            min_h.update(zip(self._kinds_present, mins, strict=True))
             res = self.qp.solve(u_f, A, b, c_x, c_y)
             solve_ms = res.solve_ms
             u = res.u if res.ok else None
@@ -135,12 +135,14 @@ class Controller:
                 else:
                     u, fallback = None, "brake"
             if u is not None and np.isfinite(u).all():
-                act = np.flatnonzero(A @ u >= b - 1e-6 * (1.0 + np.abs(b)))
-                active = [self.rows.labels[i] for i in act]
-        if u is None or not np.isfinite(u).all():
+                act = (A @ u >= b - 1e-6 * (1.0 + np.abs(b))).nonzero()[0]  # np.flatnonzero: +0.7 us
+                active = [self.rows.labels[i] for i in act.tolist()]
+            else:
+                u = None  # non-finite: brake (so from here u is finite or None, checked once)
+        if u is None:
             U, fallback = brake(Pdot, self.alpha, self.dt), "brake"
         else:
-            u = np.minimum(np.maximum(u, -self.box), self.box)  # tolerances never leave the box
+            u = np.minimum(np.maximum(u, self._neg_box), self.box)  # tolerances never leave the box
             U = u.reshape(2, self.n)
         if fallback:
             self.stats["fallbacks"] += 1

@@ -57,6 +57,16 @@ def median_ticks(ticks) -> int:
     return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) // 2
 
 
+def largest_eigenvalue_2x2(a, b, c):
+    """Largest eigenvalue of the symmetric [[a, b], [b, c]], elementwise (closed form).
+
+    (a + c)/2 + sqrt(((a - c)/2)^2 + b^2), with hypot against overflow. Equals
+    np.linalg.eigvalsh(...)[..., -1] to an ulp or two (tests/unit/test_controller_fast.py);
+    both blocks of 3 tracks in 2.3 us, against 8.4 us for the two eigvalsh calls.
+    """
+    return 0.5 * (a + c) + np.hypot(0.5 * (a - c), b)
+
+
 def obstacles_from_tracks(msg: Tracks | None, extra_s: float) -> Obstacles:
     """Tracks as the controller should see them `extra_s` seconds after the message's tick.
 
@@ -70,13 +80,14 @@ def obstacles_from_tracks(msg: Tracks | None, extra_s: float) -> Obstacles:
     if msg is None or not msg.tracks:
         return Obstacles.empty()
     extra_s = max(float(extra_s), 0.0)
-    p = np.array([tr.p for tr in msg.tracks], float).T
-    v = np.array([tr.v for tr in msg.tracks], float).T
-    r = np.array([tr.r for tr in msg.tracks], float)
-    age = np.array([tr.age for tr in msg.tracks], float)
-    cov = np.array([tr.cov for tr in msg.tracks], float).reshape(-1, 4, 4)
-    sigma_p = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[:, :2, :2])[:, -1], 0.0))
-    sigma_v = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[:, 2:, 2:])[:, -1], 0.0))
+    # One pass over the tracks into one C-ordered 12 x M array (a ufunc on its rows costs
+    # ~0.3 us, ~0.7 us on the strided rows of the bare transpose). Of each 4x4 row-major cov,
+    # the lower triangle of the position and velocity blocks, as eigvalsh would read them:
+    # a = (cov[0], cov[10]), b = (cov[4], cov[14]), c = (cov[5], cov[15]). paper-s2: 22.0 -> 13.7 us.
+    T = np.array([(*tr.p, *tr.v, tr.r, tr.age, tr.cov[0], tr.cov[10], tr.cov[4], tr.cov[14], tr.cov[5], tr.cov[15])
+                  for tr in msg.tracks], float).T.copy()
+    p, v, r, age = T[0:2], T[2:4], T[4], T[5]
+    sigma_p, sigma_v = np.sqrt(np.maximum(largest_eigenvalue_2x2(T[6:8], T[8:10], T[10:12]), 0.0))
     unseen = age + extra_s
     inflate = 3.0 * (sigma_p + sigma_v * extra_s) + np.hypot(v[0], v[1]) * unseen
     return Obstacles(p + v * extra_s, v, r, np.minimum(inflate, 2.0))
@@ -162,12 +173,12 @@ def main(argv: list[str] | None = None) -> int:
             # apply the command sent for j - L.
             latency.append(K - max(s.tick for s in states.values()))
             L = min(median_ticks(latency), args.cmd_timeout - 1)
-            P, Pdot = np.zeros((2, n)), np.zeros((2, n))
-            nan = np.full((2, n), np.nan)
+            # All states as received in one call (3.8 -> 2.9 us at N = 5), then the stale ones replaced
+            PPdot = np.array([(*states[i].p, *states[i].v) for i in range(n)], float).T.copy()
+            P, Pdot = PPdot[:2], PPdot[2:]
             for i, s in states.items():
-                if s.tick >= K + L:
-                    P[:, i], Pdot[:, i] = s.p, s.v
-                else:  # stale: predict forward with the commands sent meanwhile (DESIGN §5)
+                if s.tick < K + L:  # stale: predict forward with the commands sent meanwhile (DESIGN §5)
+                    nan = np.full((2, n), np.nan)
                     u = np.array([U_hist.get(k - L, nan)[:, i] for k in range(s.tick, min(K + L, s.tick + HISTORY))])
                     hold = len(u) if driver_names[i] in live else 0  # no driver: the world brakes it
                     P[:, i], Pdot[:, i] = predict_state(s.p, s.v, u.reshape(-1, 2), K + L - s.tick, hold,
@@ -175,8 +186,8 @@ def main(argv: list[str] | None = None) -> int:
             extra = 0.0 if tracks is None else max(K + L - tracks.tick, 0) * dt
             U, d = ctrl.step(P, Pdot, obstacles_from_tracks(tracks, extra), K * dt)
             t = K * dt
-            for i in range(n):
-                pub_cmd[i].put(Cmd(tick=K, t=t, robot=i, u=U[:, i].tolist(), fallback=d.fallback))
+            for i, u_i in enumerate(U.T.tolist()):
+                pub_cmd[i].put(Cmd(tick=K, t=t, robot=i, u=u_i, fallback=d.fallback))
             U_hist[K] = U
             while (oldest := next(iter(U_hist))) <= K - HISTORY:  # keys in insertion (tick) order
                 del U_hist[oldest]
