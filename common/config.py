@@ -472,6 +472,7 @@ class Stack:
     readiness_timeout: float = 60.0
     hold_reached_s: float = 1.0  # a run ends once the target is reached and held this long (sim time)
     stall_timeout_s: float = 60.0  # wall s without a new tick before a started run counts as failed
+    cpu_latency_us: int | None = None  # a PM QoS request held during the run (common.node.CpuLatency)
 
 
 def resolve_stack_path(name_or_path: str | Path) -> Path | None:
@@ -504,6 +505,10 @@ def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
     ready = r.num("readiness_timeout", 60.0, lo=0.0, lo_open=True)
     hold = r.num("hold_reached_s", 1.0, lo=0.0)
     stall = r.num("stall_timeout_s", 60.0, lo=0.0, lo_open=True)
+    cpu_latency = r.get("cpu_latency_us", None)
+    if cpu_latency is not None and (isinstance(cpu_latency, bool) or not isinstance(cpu_latency, int)
+                                    or not 0 <= cpu_latency <= 2_000_000_000):
+        raise r.fail("cpu_latency_us", f"expected an integer number of microseconds >= 0, got {cpu_latency!r}")
     procs = r.get("process")
     if not isinstance(procs, list) or not procs:
         raise r.fail("process", "expected at least one [[process]] table")
@@ -541,4 +546,5 @@ def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
     if not any(sp.name == "world" for sp in specs):
         raise r.fail("process", "expected a [[process]] named \"world\" (the plant and the clock)")
     return Stack(name=name, source=source, scenario=sc, processes=tuple(specs), zenoh_profile=profile,
-                 readiness_timeout=ready, hold_reached_s=hold, stall_timeout_s=stall)
+                 readiness_timeout=ready, hold_reached_s=hold, stall_timeout_s=stall,
+                 cpu_latency_us=cpu_latency)

@@ -46,6 +46,47 @@ def set_rt_priority(pid: int, prio: int) -> str:
     return f"rr:{prio}"
 
 
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+class CpuLatency:
+    """A Linux PM QoS request: idle cores wake within ``us`` microseconds while it is held.
+
+    Idle cores of a VM halt, and waking one for a message costs ~100-200 us (measured here:
+    a two-process Zenoh round trip 440 us with halting cores, 98 us with the request at 0);
+    a request of 0 keeps idle cores polling instead. It is the process's open file: it ends
+    when closed or when the process dies, so it never outlives the run. Needs write access to
+    /dev/cpu_dma_latency (root); without it, or off Linux, nothing is held and ``state`` says why.
+    """
+
+    def __init__(self, us: int | None, device: str = CPU_LATENCY_DEVICE):
+        self._fd: int | None = None
+        if us is None:
+            self.state = "not requested"
+            return
+        try:
+            fd = os.open(device, os.O_WRONLY)
+        except OSError as e:
+            self.state = f"not held ({device}: {e.strerror})"
+            return
+        try:
+            os.write(fd, int(us).to_bytes(4, sys.byteorder, signed=True))
+        except OSError as e:
+            os.close(fd)
+            self.state = f"not held ({device}: {e.strerror})"
+            return
+        self._fd, self.state = fd, f"{int(us)} us"
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
 def apply_rt_priority(value: str | None) -> str:
     """This process under SCHED_RR at priority ``value`` (1..99, $FLEXFORM_RT_PRIORITY);
     "normal" if unset. ValueError if value is not an integer in 1..99."""

@@ -28,7 +28,7 @@ import numpy as np
 
 from common.config import ProcessSpec, Scenario, Stack
 from common.metrics import RunMetrics, tick_stats
-from common.node import ENV_RT_PRIORITY, set_rt_priority
+from common.node import ENV_RT_PRIORITY, CpuLatency, set_rt_priority
 from tools.sim import SCHEMA_VERSION
 
 EXIT_OK, EXIT_UNSAFE, EXIT_BAD_INPUT, EXIT_SERVICE_FAILED = 0, 1, 2, 3
@@ -139,6 +139,7 @@ class Supervisor:
         signal.signal(signal.SIGTERM, self._on_sigint)
         wall0 = time.monotonic()
         book = Books(self.sc, self.stack.hold_reached_s)
+        self.cpu_latency = CpuLatency(self.stack.cpu_latency_us)  # held until this process ends
         try:
             # no fault layer: the supervisor keeps the books from what was really sent
             with Bus("supervisor", self.ns, profile=self.stack.zenoh_profile,
@@ -150,7 +151,8 @@ class Supervisor:
                 alive = bus.watch_alive("*")
                 bus.announce()
                 self.say(f"event=start pid={os.getpid()} port={self.port} ns={self.ns} "
-                         f"mode={'realtime' if self.realtime else 'lockstep'}")
+                         f"mode={'realtime' if self.realtime else 'lockstep'} "
+                         f"cpu_latency={self.cpu_latency.state!r}")
                 # how other tools join this run: flexform monitor/faults --run DIR read it
                 (self.run_dir / "stack.json").write_text(json.dumps({
                     "ns": self.ns, "connect": f"tcp/{self.host}:{self.port}", "port": self.port,
@@ -180,6 +182,7 @@ class Supervisor:
                 return self._finish(book, wall0, code)
         finally:
             self.stop_all()
+            self.cpu_latency.release()
             signal.signal(signal.SIGINT, prev)
             self.log.close()
 
@@ -419,6 +422,7 @@ class Books:
                                       "cpu_s": stats.get(c.name, {}).get("cpu_s"),
                                       "sched": stats.get(c.name, {}).get("sched")}
                              for c in sup.children},
+                "cpu_latency": sup.cpu_latency.state,
                 "restarts": sum(c.restarts for c in sup.children),
                 "rejected": int(sum(sum(v.get("rejected", {}).values()) for v in stats.values())),
                 "state_to_cmd_ms": {"p50": round(float(np.median(lat_p50)), 4) if lat_p50 else None,

@@ -29,6 +29,9 @@ def summary_table(s: dict) -> str:
     for name, svc in st.get("services", {}).items():
         sched.setdefault(svc.get("sched") or "unknown", []).append(name)
     if sched:
-        rows.append(("scheduling", "  ".join(f"{k}: {', '.join(v)}" for k, v in sched.items())))
+        line = "  ".join(f"{k}: {', '.join(v)}" for k, v in sched.items())
+        if "cpu_latency" in st:
+            line += f"  cpu_latency: {st['cpu_latency']}"
+        rows.append(("scheduling", line))
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)

@@ -74,6 +74,9 @@ STACKS = [(name, edit(STACK, (old, new)), f"process[{process_index(STACK, old)}]
           for name, old, new, fld in STACKS]
 STACKS.append(("negative_readiness_timeout", edit(STACK, ("readiness_timeout = 60.0", "readiness_timeout = -1.0")),
                "readiness_timeout"))
+STACKS.append(("negative_cpu_latency", edit(STACK, ("cpu_latency_us = 0", "cpu_latency_us = -5")), "cpu_latency_us"))
+STACKS.append(("cpu_latency_as_text", edit(STACK, ("cpu_latency_us = 0", 'cpu_latency_us = "low"')),
+               "cpu_latency_us"))
 FAULT_FILES = [
     ("drop_above_one", edit(FAULTS, ("drop = 0.1", "drop = 1.5")), "fault[0].drop"),
     ("negative_delay", edit(FAULTS, ("delay = 3", "delay = -3")), "fault[0].delay"),
