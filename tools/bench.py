@@ -107,7 +107,12 @@ def run_stack(scenario: str, *extra: str) -> dict:
         out = Path(tmp) / "run"
         subprocess.run([sys.executable, "-m", "tools.cli", "up", scenario, "--out", str(out), "--quiet", *extra],
                        check=False, capture_output=True, timeout=900)
-        return json.loads((out / "summary.json").read_text())
+        summary = json.loads((out / "summary.json").read_text())
+        if "--no-record" not in extra and "--realtime" not in extra:
+            from tools.timeline import tick_phases
+
+            summary["tick_timeline_ms"] = tick_phases(out)  # where the tick's wall time goes
+        return summary
 
 
 def stack_records(quick: bool = False) -> list[dict]:
@@ -136,8 +141,11 @@ def stack_records(quick: bool = False) -> list[dict]:
                         "reached": s["reached"], "hops_ms": st.get("hops_ms"),
                         "lockstep_rtf_runs": [r["stack"]["realtime_factor"] for r in runs[name]],
                         "cpu_ms_per_tick": cpu_per_tick(s), "sched": scheduling(s),
+                        "cpu_latency": st.get("cpu_latency"),
                         "state_to_cmd_ms_p50": st["state_to_cmd_ms"]["p50"],
                         "state_to_cmd_ms_p99": st["state_to_cmd_ms"]["p99"]})
+        if s.get("tick_timeline_ms"):
+            records[-1]["tick_timeline_ms"] = s["tick_timeline_ms"]
         print(_stack_row(records[-1]), flush=True)
     rec, bare = (statistics.median(runs[n][i]["stack"]["realtime_factor"] for i in range(len(runs[n])))
                  for n, _ in variants)
@@ -150,7 +158,7 @@ def stack_records(quick: bool = False) -> list[dict]:
                     "state_to_cmd_ms_p50": st["state_to_cmd_ms"]["p50"],
                     "state_to_cmd_ms_p99": st["state_to_cmd_ms"]["p99"],
                     "deadline_misses": st["deadline_misses"], "hops_ms": st.get("hops_ms"),
-                    "sched": scheduling(s)})
+                    "sched": scheduling(s), "cpu_latency": st.get("cpu_latency")})
     print(_stack_row(records[-1]), flush=True)
     return records
 
@@ -158,8 +166,12 @@ def stack_records(quick: bool = False) -> list[dict]:
 def _stack_row(r: dict) -> str:
     hops = "  ".join(f"{h} {v['p50']:.2f}/{v['p99']:.2f}" for h, v in (r.get("hops_ms") or {}).items())
     rtf = r.get("lockstep_rtf") or r.get("realtime_factor")
-    return (f"{r['name']:<28} rtf={rtf}  state->cmd p50={r['state_to_cmd_ms_p50']} ms "
+    line = (f"{r['name']:<28} rtf={rtf}  state->cmd p50={r['state_to_cmd_ms_p50']} ms "
             f"p99={r['state_to_cmd_ms_p99']} ms  hops p50/p99 ms: {hops}")
+    if tl := r.get("tick_timeline_ms"):
+        line += "\n    tick timeline, ms after the world's first put (p50): " + "  ".join(
+            f"{k} {v:.2f}" for k, v in tl.items() if k != "ticks")
+    return line
 
 
 def machine() -> dict:

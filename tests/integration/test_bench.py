@@ -30,6 +30,10 @@ def test_bench_stack_writes_the_fields_the_issue_asks_for(tmp_path):
         rec = records[name]
         assert rec["lockstep_rtf"] > 0 and len(rec["lockstep_rtf_runs"]) == 1
         assert set(rec["hops_ms"]) >= {"world->driver", "driver->controller", "controller->driver", "driver->world"}
+    tl = records["paper-s1/lockstep"]["tick_timeline_ms"]  # from the recording's stamps
+    assert tl["ticks"] > 0
+    assert 0 <= tl["odom_last"] < tl["state_last"] < tl["cmd_first"] < tl["act_last"] < tl["next_tick"]
+    assert "tick_timeline_ms" not in records["paper-s1/lockstep-no-recorder"]
     assert "recorder" in records["paper-s1/lockstep"]["sched"]
     assert "recorder" not in records["paper-s1/lockstep-no-recorder"]["sched"]
     assert records["paper-s1/realtime"]["lockstep_rtf"] is None
