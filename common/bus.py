@@ -70,7 +70,14 @@ from common.messages import FaultPolicyMsg, Message, MessageError, decode, encod
 from common.presence import AliveWatch
 from common.receive import ENV_FAULTS, ENV_RUN_DIR, ENV_SEED, MAX_TICKS_AHEAD, NodeFaults, TickGuard
 from common.topics import Kind, Topics, parse_key, validate_service
-from common.zenoh_conf import ENV_CONNECT, ENV_LISTEN, close_at_exit, endpoints, profile_path
+from common.zenoh_conf import (
+    ENV_CONNECT,
+    ENV_LISTEN,
+    close_at_exit,
+    endpoints,
+    profile_path,
+    set_runtime,
+)
 
 log = logging.getLogger("flexform.bus")
 
@@ -335,6 +342,7 @@ class Bus:
             eps = endpoints(arg, env)
             if eps is not None:
                 conf.insert_json5(f"{name}/endpoints", msgspec.json.encode(eps).decode())
+        set_runtime()  # before Zenoh starts its thread pools (at the process's first open)
         self.session = zenoh.open(conf)
         close_at_exit(self)
         if self.faults is not None:  # internal: its messages change the policy, never reach the loop

@@ -2,7 +2,8 @@
 
 Profiles are deploy/zenoh/<name>.json5 (FLEXFORM_ZENOH_PROFILE, default "local");
 connect/listen endpoints come from arguments or FLEXFORM_ZENOH_CONNECT /
-FLEXFORM_ZENOH_LISTEN (comma-separated).
+FLEXFORM_ZENOH_LISTEN (comma-separated); Zenoh's thread pools from ZENOH_RUNTIME
+(default RUNTIME below).
 """
 
 from __future__ import annotations
@@ -18,6 +19,19 @@ PROFILE_DIR = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
 ENV_CONNECT = "FLEXFORM_ZENOH_CONNECT"
 ENV_LISTEN = "FLEXFORM_ZENOH_LISTEN"
 ENV_PROFILE = "FLEXFORM_ZENOH_PROFILE"
+
+# Zenoh's thread pools (its ZRuntime, read once per process from this variable, RON syntax).
+# Its acceptor and network runtimes each keep a thread that woke once per control tick in
+# every node (per-thread context switches, paper-s1 lockstep); handed over to the receive
+# runtime, that work runs on threads that are awake anyway. Measured: lockstep real-time
+# factor 3.43/3.66/3.59 -> 3.75/3.79/3.75 (alternating runs). A ZENOH_RUNTIME already set wins.
+ENV_RUNTIME = "ZENOH_RUNTIME"
+RUNTIME = "(acc: (handover: rx), net: (handover: rx))"
+
+
+def set_runtime() -> None:
+    """ZENOH_RUNTIME for this process (and its children) unless already set."""
+    os.environ.setdefault(ENV_RUNTIME, RUNTIME)
 
 # Zenoh ignores a malformed connect endpoint silently; catch the common slips here.
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws)/(\[[0-9a-fA-F:.]+\]|[^\s/:\[\]]+):\d{1,5}(#\S*)?$")
