@@ -209,6 +209,54 @@ def fault_counts(bus) -> dict:
     return dict(getattr(bus, "fault_counts", None) or {})
 
 
+class Window:
+    """The last `keep` samples of a float series in a preallocated ring, for percentiles.
+
+    Nodes append one per message and summarise once a second (StatsFile): a ring costs
+    no conversion at summary time, and p50 and p99 come from one sort (measured, 2 hops x
+    20000 samples: 2.0 ms a summary as deques with np.percentile, 0.15 ms now), which
+    matters because a node's summary delays its part of the control chain while it runs.
+    """
+
+    def __init__(self, keep: int = 20000):
+        import numpy as np
+
+        self._a = np.empty(keep)
+        self._keep, self._n = keep, 0
+
+    def append(self, x: float) -> None:
+        self._a[self._n % self._keep] = x
+        self._n += 1
+
+    def __len__(self) -> int:
+        return min(self._n, self._keep)
+
+    def values(self):
+        """The samples kept (a view, in ring order: fine for percentiles)."""
+        return self._a[:len(self)]
+
+    def percentiles(self, digits: int | None = None) -> dict:
+        """{"p50", "p99", "n"}: None for both percentiles when empty."""
+        import numpy as np
+
+        n = len(self)
+        if not n:
+            return {"p50": None, "p99": None, "n": 0}
+        a = np.sort(self.values())  # a sort beats np.percentile's partition here (82 vs 300 us)
+        p50, p99 = (_linear(a, q) for q in (0.50, 0.99))
+        if digits is not None:
+            p50, p99 = round(p50, digits), round(p99, digits)
+        return {"p50": p50, "p99": p99, "n": n}
+
+
+def _linear(a, q: float) -> float:
+    """The q-quantile of sorted a, interpolated as np.percentile's default ("linear")."""
+    pos = q * (len(a) - 1)
+    lo = int(pos)
+    hi = min(lo + 1, len(a) - 1)
+    return float(a[lo] + (a[hi] - a[lo]) * (pos - lo))
+
+
 class Hops:
     """One-way latencies per hop (receive wall time - the message's stamp_ns), in ms.
 
@@ -217,24 +265,14 @@ class Hops:
     """
 
     def __init__(self, keep: int = 20000):
-        from collections import deque
-
         self.keep = keep
-        self.samples: dict[str, Any] = {}
-        self._deque = deque
+        self.samples: dict[str, Window] = {}
 
     def add(self, hop: str, stamp_ns: int) -> None:
-        q = self.samples.get(hop)
-        if q is None:
-            q = self.samples[hop] = self._deque(maxlen=self.keep)
-        q.append((time.time_ns() - stamp_ns) / 1e6)
+        w = self.samples.get(hop)
+        if w is None:
+            w = self.samples[hop] = Window(self.keep)
+        w.append((time.time_ns() - stamp_ns) / 1e6)
 
     def summary(self) -> dict[str, dict]:
-        import numpy as np
-
-        out = {}
-        for hop, q in self.samples.items():
-            a = np.fromiter(q, float)
-            out[hop] = {"p50": round(float(np.percentile(a, 50)), 4), "p99": round(float(np.percentile(a, 99)), 4),
-                        "n": len(a)}
-        return out
+        return {hop: w.percentiles(digits=4) for hop, w in self.samples.items()}

@@ -21,7 +21,15 @@ import numpy as np
 from common.braking import brake
 from common.bus import Bus
 from common.messages import Cmd, ControllerStatus, State, Target, Tracks
-from common.node import Hops, StatsFile, fault_counts, load_or_exit, node_parser, setup_logging
+from common.node import (
+    Hops,
+    StatsFile,
+    Window,
+    fault_counts,
+    load_or_exit,
+    node_parser,
+    setup_logging,
+)
 from services.controller.cbf_rows import Obstacles
 from services.controller.core import Controller
 
@@ -106,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     mode = "realtime" if args.realtime else "lockstep"
     wait_s = 0.3 * dt if args.realtime else args.deadline
     stats = StatsFile(SERVICE)
-    tick_ms: list[float] = []
+    tick_ms = Window(50000)
     hops = Hops()
     with Bus(SERVICE, args.ns) as bus:
         bus.install_signal_handlers()
@@ -206,8 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _stats(ctrl: Controller, bus: Bus, tick_ms: list[float], hops) -> dict:
-    a = np.asarray(tick_ms[-50000:]) if tick_ms else np.zeros(1)
+def _stats(ctrl: Controller, bus: Bus, tick_ms: Window, hops) -> dict:
+    pc = tick_ms.percentiles() if len(tick_ms) else {"p50": 0.0, "p99": 0.0}
+    top = float(tick_ms.values().max()) if len(tick_ms) else 0.0
     return {"service": SERVICE, **ctrl.stats, "rejected": dict(bus.rejected), "faults": fault_counts(bus),
-            "tick_ms": {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-                        "max": float(a.max())}, "hops_ms": hops.summary()}
+            "tick_ms": {"p50": pc["p50"], "p99": pc["p99"], "max": top}, "hops_ms": hops.summary()}

@@ -13,13 +13,18 @@ import hashlib
 import os
 import time
 from collections import deque
-from collections.abc import Sequence
-
-import numpy as np
 
 from common.bus import Bus
 from common.messages import Actuation, Cmd, Odom, State
-from common.node import Hops, StatsFile, fault_counts, load_or_exit, node_parser, setup_logging
+from common.node import (
+    Hops,
+    StatsFile,
+    Window,
+    fault_counts,
+    load_or_exit,
+    node_parser,
+    setup_logging,
+)
 from services.driver.core import DriverCore
 
 
@@ -52,13 +57,6 @@ class DigestChain:
         return out
 
 
-def percentiles(xs: Sequence[float]) -> dict:
-    if not xs:
-        return {"p50": None, "p99": None, "n": 0}
-    a = np.asarray(xs)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": len(xs)}
-
-
 def main(argv: list[str] | None = None) -> int:
     p = node_parser("driver")
     p.add_argument("--robot", type=int, required=True, help="robot index, 0-based")
@@ -73,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     realtime = args.realtime
     core = DriverCore(i, float(sc.alpha[i]), sc.dt, args.cmd_timeout, realtime=realtime)
     stats = StatsFile(service)
-    latency_ms: deque[float] = deque(maxlen=20000)
+    latency_ms = Window(20000)
     hops = Hops()
     sent_at: dict[int, float] = {}  # tick -> wall time state(tick) was published, oldest first
     # Running digests of what this robot reported and was told, checkpointed per tick, so
@@ -83,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     with Bus(service, args.ns) as bus:
         def snapshot() -> dict:
             return {"service": service, **core.stats(), "rejected": dict(bus.rejected), "faults": fault_counts(bus),
-                    "state_to_cmd_ms": percentiles(latency_ms), "hops_ms": hops.summary()}
+                    "state_to_cmd_ms": latency_ms.percentiles(), "hops_ms": hops.summary()}
 
         bus.install_signal_handlers()
         T = bus.topics

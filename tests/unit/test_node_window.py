@@ -1,0 +1,33 @@
+"""common.node.Window / Hops: the percentiles a node reports, as numpy computes them."""
+
+import numpy as np
+import pytest
+
+from common.node import Hops, Window
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 49, 50, 51, 137])
+def test_percentiles_of_the_last_keep_samples_equal_numpys(n):
+    xs = np.random.default_rng(n).normal(size=n)
+    w = Window(keep=50)
+    for x in xs:
+        w.append(float(x))
+    kept = xs[-50:]
+    got = w.percentiles()
+    assert got["n"] == len(w) == len(kept)
+    assert got["p50"] == pytest.approx(np.percentile(kept, 50), abs=1e-12)
+    assert got["p99"] == pytest.approx(np.percentile(kept, 99), abs=1e-12)
+    assert sorted(w.values()) == sorted(kept)
+
+
+def test_empty_window_has_no_percentiles():
+    assert Window(10).percentiles() == {"p50": None, "p99": None, "n": 0}
+
+
+def test_hops_keep_one_window_per_hop_in_ms():
+    h = Hops(keep=100)
+    for lag_ns in (1_000_000, 3_000_000):
+        h.add("a->b", __import__("time").time_ns() - lag_ns)
+    s = h.summary()
+    assert set(s) == {"a->b"} and s["a->b"]["n"] == 2
+    assert 1.0 <= s["a->b"]["p50"] < 10.0 and s["a->b"]["p99"] >= s["a->b"]["p50"]
