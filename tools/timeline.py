@@ -24,7 +24,7 @@ from pathlib import Path
 
 from common.messages import MessageError
 from common.topics import Kind, parse_key
-from services.recorder.core import _header, read_messages
+from services.recorder.core import read_header, read_messages
 
 # (label, kind, first or last put of that kind within the tick)
 STAGES = (("odom_last", Kind.ODOM, max), ("state_last", Kind.STATE, max), ("tracks", Kind.TRACKS, max),
@@ -45,7 +45,7 @@ def tick_phases(recording: str | Path, skip: int = 50) -> dict[str, float] | Non
         if kind not in KINDS:
             continue
         try:
-            h = _header(rec.data)
+            h = read_header(rec.data)
         except MessageError:
             continue
         stamps.setdefault(h.tick, {}).setdefault(kind, []).append(h.stamp_ns)

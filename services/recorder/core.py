@@ -146,7 +146,7 @@ class RecorderCore:
             if ch is None:
                 raise MessageError("no message type is carried on this key")
             cid, cls = ch
-            msg = decode(cls, data) if self.validate else _header(data)
+            msg = decode(cls, data) if self.validate else read_header(data)
         except MessageError as e:
             self.rejected[key] = self.rejected.get(key, 0) + 1
             self.last_reason[key] = e.reason
@@ -182,7 +182,8 @@ class _Header(Message, forbid_unknown_fields=False):
     """The common header alone: what the recorder needs when it does not validate."""
 
 
-def _header(data: bytes) -> Message:
+def read_header(data: bytes) -> Message:
+    """A payload's common header (tick, t, stamp_ns, seq) without validating the rest."""
     import msgspec
 
     try:

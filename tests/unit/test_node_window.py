@@ -1,5 +1,7 @@
 """common.node.Window / Hops: the percentiles a node reports, as numpy computes them."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -26,8 +28,11 @@ def test_empty_window_has_no_percentiles():
 
 def test_hops_keep_one_window_per_hop_in_ms():
     h = Hops(keep=100)
-    for lag_ns in (1_000_000, 3_000_000):
-        h.add("a->b", __import__("time").time_ns() - lag_ns)
+    for lag_ns in (1_000_000, 3_000_000):  # messages stamped 1 ms and 3 ms ago
+        h.add("a->b", time.time_ns() - lag_ns)
     s = h.summary()
     assert set(s) == {"a->b"} and s["a->b"]["n"] == 2
+    # p50 interpolates to 2 ms plus the microseconds between stamping and add(); the upper
+    # bound leaves room for a scheduler pause on a loaded CI machine. It fails if Hops stopped
+    # converting ns to ms (p50 would be ~2e6 or ~2e-3) or lost a sample.
     assert 1.0 <= s["a->b"]["p50"] < 10.0 and s["a->b"]["p99"] >= s["a->b"]["p50"]
