@@ -18,7 +18,11 @@ A node loop::
 
 Samples are copied out of Zenoh's thread into per-subscription inboxes and only
 decoded in ``poll``/``recv`` on the node's thread. A payload that fails decode is
-counted in ``bus.rejected[key]`` and logged (rate-limited), never raised.
+counted in ``bus.rejected[key]`` and logged (rate-limited), never raised. One
+subscription per bus may be its waker (``subscribe(..., wake=True)``, the node's main
+input): its samples skip the callback thread, the loop sleeps in its Zenoh channel,
+and every other wake-up (samples of other subscriptions, stop, presence, timeouts)
+kicks that channel with a local DELETE (``Bus._raise``, ``Alarm``).
 
 Receive filter and fault layer: every decoded message goes through
 ``filter(key, msg, now) -> [(deliver_at, msg), ...]``; an empty list drops it,
@@ -54,6 +58,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import logging
+import math
 import os
 import signal
 import threading
@@ -111,11 +116,13 @@ class Wake:
         self._lock = threading.Lock()
         self._lock.acquire()
 
-    def set(self) -> None:
+    def set(self) -> bool:
+        """Raise the flag; True if this call raised it (it was lowered)."""
         try:
             self._lock.release()
+            return True
         except RuntimeError:  # already raised
-            pass
+            return False
 
     def clear(self) -> None:
         self._lock.acquire(blocking=False)
@@ -129,6 +136,53 @@ class Wake:
             return False
         self.set()
         return True
+
+
+class Alarm:
+    """Raises the bus's wake flag when a timed wait on a Zenoh channel runs out.
+
+    A loop blocked in a Zenoh channel's ``recv`` (the bus's waker, see ``Bus.subscribe``)
+    has no timeout of its own; this thread gives it one. ``arm(due)`` before blocking,
+    ``disarm()`` after. The thread is only woken when a wait ends sooner than the one it
+    sleeps for: a lockstep loop arming ever later deadlines costs it one wake-up per
+    deadline, not one per wait.
+    """
+
+    def __init__(self, fire: Callable[[], object]):
+        self._fire = fire
+        self._cond = threading.Condition(threading.Lock())
+        self._due = math.inf  # monotonic s at which the current wait ends
+        self._target = math.inf  # when the thread wakes next
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="flexform-alarm", daemon=True)
+        self._thread.start()
+
+    def arm(self, due: float) -> None:
+        with self._cond:
+            self._due = due
+            if due < self._target:
+                self._cond.notify()
+
+    def disarm(self) -> None:
+        self._due = math.inf  # a stale fire only costs the loop one empty poll
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        self._thread.join(timeout=1.0)
+
+    def _run(self) -> None:
+        with self._cond:
+            while not self._closed:
+                left = self._due - time.monotonic()
+                if left <= 0:
+                    self._due = math.inf
+                    self._fire()
+                    continue
+                self._target = self._due
+                self._cond.wait(None if left == math.inf else left)
+                self._target = math.inf
 
 
 class Delivery(NamedTuple):
@@ -184,10 +238,15 @@ class Publisher:
 
 
 class Subscription:
-    """Typed subscription; samples wait in an inbox until the node loop polls."""
+    """Typed subscription; samples wait in an inbox until the node loop polls.
+
+    A waker subscription (``wake=True``) has no callback: its samples wait in a Zenoh
+    channel (FIFO, ``capacity`` deep: a loop that stops reading slows the senders, nothing
+    is dropped) that the node loop blocks on and drains itself.
+    """
 
     def __init__(self, bus: Bus, key_expr: str, msg_type: type[Message] | None, latest_only: bool,
-                 n_robots: int | None, capacity: int):
+                 n_robots: int | None, capacity: int, wake: bool = False):
         self.key_expr, self.msg_type, self.n_robots = key_expr, msg_type, n_robots
         self.latest_only = latest_only
         self._bus = bus
@@ -198,7 +257,12 @@ class Subscription:
         self._held: list[tuple[float, int, str, Message]] = []  # heap of withheld messages
         self._order = itertools.count()
         self._key_info: dict[str, tuple[type[Message] | None, int | None, Kind]] = {}
-        self._sub = bus.session.declare_subscriber(key_expr, self._on_sample)
+        if wake:
+            self._chan = bus.session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity))
+            self._sub = self._chan
+        else:
+            self._chan = None
+            self._sub = bus.session.declare_subscriber(key_expr, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Zenoh's thread: copy the bytes out and wake the node loop; no decoding, no Zenoh calls.
@@ -207,6 +271,10 @@ class Subscription:
 
     def push(self, key: str, data: bytes) -> None:
         """Queue a raw payload as if it had just crossed Zenoh on key (thread safe)."""
+        self._queue(key, data)
+        self._bus._raise()
+
+    def _queue(self, key: str, data: bytes) -> None:
         with self._lock:
             self._bus._count(self._bus._received, key)
             if self.latest_only:
@@ -216,9 +284,19 @@ class Subscription:
                     self._fifo.popleft()
                     self._bus._count(self._bus._overflowed, key)
                 self._fifo.append((key, data))
-        self._bus._wake.set()
+
+    def _block(self) -> None:
+        """Waker: sleep in Zenoh's channel until a sample (or a kick, a local DELETE) comes."""
+        self._keep(self._chan.recv())
+
+    def _keep(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:  # a DELETE only woke the loop (Bus._raise)
+            self._queue(str(sample.key_expr), sample.payload.to_bytes())
 
     def _take(self) -> list[tuple[str, bytes]]:
+        if self._chan is not None:  # the waker: what waits in Zenoh's channel, without blocking
+            while (sample := self._chan.try_recv()) is not None:
+                self._keep(sample)
         if not (self._fifo or self._latest):  # the usual poll: nothing new, no lock needed
             return []  # (a sample pushed meanwhile raises the bus's wake flag: polled again)
         with self._lock:
@@ -331,10 +409,14 @@ class Bus:
         self._count_lock = threading.Lock()
         self._last_reject_log: dict[str, float] = {}
         self._subs: list[Subscription] = []
+        self._waker: Subscription | None = None  # the subscription the loop sleeps in, if any
+        self._kick_key: str | None = None
+        self._alarm: Alarm | None = None
         self._watches: list[AliveWatch] = []
         self._pubs: list[Publisher] = []
         self._token = None
         self._closed = False
+        self._session_closed = False
         self._close_lock = threading.Lock()
 
         conf = zenoh.Config.from_file(str(profile_path(profile)))
@@ -359,14 +441,32 @@ class Bus:
 
     def subscribe(self, key_expr: str, msg_type: type[Message] | None, *,
                   latest_only: bool = False, n_robots: int | None = None,
-                  capacity: int = 10_000) -> Subscription:
+                  capacity: int = 10_000, wake: bool = False) -> Subscription:
         """msg_type None = the type each key carries (e.g. a recorder on topics.all()).
 
         latest_only keeps only the newest undelivered message per key (latest-value topics);
         otherwise up to ``capacity`` wait per subscription and the oldest overflow is counted.
+
+        wake: the loop sleeps in this subscription's Zenoh channel (at most one per bus; the
+        input the loop waits for most). Its samples reach the loop without the hand-off
+        through a callback thread that every other subscription's samples take (measured:
+        Zenoh ping-pong round trip 54 -> 38 us, and less CPU per message). Samples of the
+        other subscriptions, stop requests, presence changes and timeouts wake it with a
+        local DELETE on this key. Its key expression may hold whole-chunk wildcards only.
         """
-        sub = Subscription(self, self._own(key_expr), msg_type, latest_only, n_robots, capacity)
+        key_expr = self._own(key_expr)
+        if wake:
+            if self._waker is not None:
+                raise ValueError(f"{self.service}: {self._waker.key_expr} is already this bus's waker")
+            chunks = key_expr.split("/")
+            if any(("*" in c or "$" in c) and c not in ("*", "**") for c in chunks):
+                raise ValueError(f"waker key expression {key_expr!r} may only hold whole-chunk wildcards")
+            kick = "/".join("wake" if c in ("*", "**") else c for c in chunks)
+        sub = Subscription(self, key_expr, msg_type, latest_only, n_robots, capacity, wake)
         self._subs.append(sub)
+        if wake:
+            self._waker, self._kick_key = sub, kick
+            self._alarm = Alarm(self._raise)
         return sub
 
     def watch_alive(self, pattern: str = "*") -> AliveWatch:
@@ -480,11 +580,36 @@ class Bus:
                 if due:
                     until = max(0.0, min(due) - time.monotonic())
                     wait = until if wait is None else min(wait, until)
+            self._sleep(wait)
+
+    def _sleep(self, wait: float | None) -> None:
+        """Until the wake flag is raised (or, with a waker, a sample of it comes) or wait s."""
+        if self._waker is None:
             self._wake.wait(wait)
+            return
+        if self._wake.is_set() or (wait is not None and wait <= 0):  # raised since the poll
+            return
+        if wait is not None:
+            self._alarm.arm(time.monotonic() + wait)
+        try:
+            self._waker._block()
+        finally:
+            self._alarm.disarm()
+
+    def _raise(self) -> None:
+        """Wake the node loop (any thread, or a signal handler): raise the flag and, if this
+        raised it and the loop sleeps in a Zenoh channel, kick that channel."""
+        if self._wake.set() and self._kick_key is not None and not self._session_closed:
+            try:
+                self.session.delete(self._kick_key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+            except Exception as e:  # closing: the loop is not sleeping in the channel any more
+                log.debug("service=%s event=kick_failed error=%s", self.service, e)
 
     @property
     def received(self) -> dict[str, int]:
-        """Samples that crossed Zenoh per key, rejected ones included (a snapshot)."""
+        """Samples that crossed Zenoh per key, rejected ones included (a snapshot).
+
+        A waker subscription's samples count once the loop has taken them from Zenoh's channel."""
         with self._count_lock:
             return dict(self._received)
 
@@ -514,7 +639,7 @@ class Bus:
     def request_stop(self) -> None:
         """Make the node loop end: recv returns and ``stopping`` turns True. Thread/signal safe."""
         self._stop.set()
-        self._wake.set()
+        self._raise()
 
     def install_signal_handlers(self, signals=(signal.SIGINT, signal.SIGTERM)) -> None:
         """First SIGINT/SIGTERM stops the loop gracefully; a second one acts as default."""
@@ -541,6 +666,9 @@ class Bus:
                     obj.undeclare()
             except Exception as e:  # a half-dead session must still be closed below
                 log.debug("service=%s event=undeclare_failed error=%s", self.service, e)
+        if self._alarm is not None:
+            self._alarm.close()
+        self._session_closed = True
         self.session.close()
         log.info("service=%s event=bus_closed", self.service)
 

@@ -31,7 +31,7 @@ class AliveWatch:
         service = str(sample.key_expr)[len(self._prefix):]
         self._events.append((service, sample.kind == zenoh.SampleKind.PUT))
         self._bus._presence.set()
-        self._bus._wake.set()
+        self._bus._raise()
 
     def poll(self) -> list[tuple[str, bool]]:
         """Changes since the last poll as (service, present), oldest first."""

@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     with Bus(SERVICE, args.ns) as bus:
         bus.install_signal_handlers()
         T = bus.topics
-        bus.subscribe(T.state(), State, n_robots=n)
+        bus.subscribe(T.state(), State, n_robots=n, wake=True)
         bus.subscribe(T.tracks(), Tracks)
         bus.subscribe(T.target(), Target, n_robots=n)
         pub_cmd = [bus.publisher(T.cmd(i), Cmd) for i in range(n)]

@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         T = bus.topics
         cmd_key = T.cmd(i)
         bus.subscribe(T.odom(i), Odom, n_robots=sc.n)
-        cmd_sub = bus.subscribe(cmd_key, Cmd, n_robots=sc.n)
+        cmd_sub = bus.subscribe(cmd_key, Cmd, n_robots=sc.n, wake=True)
         pub_state = bus.publisher(T.state(i), State)
         pub_act = bus.publisher(T.actuation(i), Actuation)
         ctrl = bus.watch_alive("controller")

@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
                     "hops_ms": hops.summary()}
 
         bus.install_signal_handlers()
-        bus.subscribe(bus.topics.detections(), Detections)
+        bus.subscribe(bus.topics.detections(), Detections, wake=True)
         pub = bus.publisher(bus.topics.tracks(), Tracks)
         bus.announce()
         log.info("event=start pid=%d mode=%s", os.getpid(), "realtime" if args.realtime else "lockstep")

@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         pub_truth = bus.publisher(T.truth(), Truth)
         pub_sheet = bus.publisher(T.sheet(), Sheet)  # reliable: recordings must be complete
         pub_event = bus.publisher(T.events(), Event)
-        act_sub = bus.subscribe(T.actuation(), Actuation, n_robots=n)
+        act_sub = bus.subscribe(T.actuation(), Actuation, n_robots=n, wake=True)
         alive = bus.watch_alive("driver-*")
         bus.announce()
         log.info("event=start pid=%d mode=%s n=%d dt=%g", os.getpid(),

@@ -4,7 +4,8 @@
 
 Roles:
   echo  - for every robot/<i>/cmd (i in --robots) publish robot/<i>/state with p = u,
-          same tick: a ping/pong partner and a "messages flow" witness.
+          same tick: a ping/pong partner and a "messages flow" witness. --wake: the loop
+          sleeps in the first cmd key's Zenoh channel (Bus.subscribe(wake=True)).
   idle  - only announce alive/<service> (a rendezvous or presence witness).
   ping  - a measurement, not a test: listen on --listen, start an echo child, and print
           the cmd->state round trip p50/p99 (JSON encode/validate/decode both ways).
@@ -41,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-signals", action="store_true", help="keep Python's default handlers")
     ap.add_argument("--no-close", action="store_true", help="exit without closing the bus")
     ap.add_argument("--count", type=int, default=5000, help="ping: round trips per rate")
+    ap.add_argument("--wake", action="store_true", help="echo: the first cmd key is the bus's waker")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(message)s")
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1: where is it stuck?
@@ -55,8 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     t = bus.topics
     pubs = {}
     if args.role == "echo":
-        for i in (int(x) for x in args.robots.split(",")):
-            bus.subscribe(t.cmd(i), Cmd, n_robots=args.n_robots)
+        for j, i in enumerate(int(x) for x in args.robots.split(",")):
+            bus.subscribe(t.cmd(i), Cmd, n_robots=args.n_robots, wake=args.wake and j == 0)
             pubs[i] = bus.publisher(t.state(i), State)
     bus.announce()  # after subscribing: seeing alive/<service> means we are listening
     try:

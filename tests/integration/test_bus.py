@@ -12,6 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -103,14 +104,16 @@ def collect(bus: Bus, want: int, timeout: float = WAIT) -> list:
     return got
 
 
-def test_messages_flow_between_processes_that_all_connect_to_one_listener(net, spawn):
+@pytest.mark.parametrize("wake", [False, True], ids=["callbacks", "waker"])
+def test_messages_flow_between_processes_that_all_connect_to_one_listener(net, spawn, wake):
     ns, ep = net
+    flag = ["--wake"] if wake else []
     hub = spawn("idle", ns, "hub", listen=ep)
-    spawn("echo", ns, "echo-a", connect=ep, extra=["--robots", "0"])
-    spawn("echo", ns, "echo-b", connect=ep, extra=["--robots", "1"])
+    spawn("echo", ns, "echo-a", connect=ep, extra=["--robots", "0", *flag])
+    spawn("echo", ns, "echo-b", connect=ep, extra=["--robots", "1", *flag])
     with Bus("probe", ns, connect=[ep]) as bus:
         alive = bus.watch_alive()
-        states = bus.subscribe(bus.topics.state(), State, n_robots=4)
+        states = bus.subscribe(bus.topics.state(), State, n_robots=4, wake=wake)
         pubs = [bus.publisher(bus.topics.cmd(i), Cmd) for i in (0, 1)]
         bus.announce()
         assert alive.wait_for({"hub", "echo-a", "echo-b"}, WAIT), alive.alive
@@ -179,11 +182,14 @@ def test_garbage_is_counted_per_key_logged_rate_limited_and_never_raised(net, sp
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_child_with_subscriber_exits_promptly_on_signal(net, spawn, sig):
+@pytest.mark.parametrize("wake", [[], ["--wake"]], ids=["callbacks", "waker"])
+def test_child_with_subscriber_exits_promptly_on_signal(net, spawn, sig, wake):
+    # waker: the signal arrives while the loop sleeps in Zenoh's channel (its handler runs
+    # there and kicks the channel)
     ns, ep = net
     with Bus("supervisor", ns, listen=[ep]) as bus:
         alive = bus.watch_alive()
-        child = spawn("echo", ns, "echo", connect=ep)
+        child = spawn("echo", ns, "echo", connect=ep, extra=wake)
         assert alive.wait_for({"echo"}, WAIT)
         os.kill(child.pid, sig)
         assert exits_within(child, 5.0) == 0
@@ -193,7 +199,9 @@ def test_child_with_subscriber_exits_promptly_on_signal(net, spawn, sig):
 
 
 @pytest.mark.parametrize("flags,sig", [(["--no-close"], signal.SIGTERM),
-                                        (["--no-signals"], signal.SIGINT)])
+                                        (["--no-signals"], signal.SIGINT),
+                                        (["--no-close", "--wake"], signal.SIGTERM),
+                                        (["--no-signals", "--wake"], signal.SIGINT)])
 def test_child_exits_even_without_close_or_without_our_handlers(net, spawn, flags, sig):
     # --no-close: the exit hook closes the session (else the interpreter hangs at exit);
     # --no-signals: Ctrl-C raises KeyboardInterrupt out of recv and the finally closes.
@@ -240,9 +248,10 @@ def test_lockstep_filter_drops_and_delays_by_tick_and_still_records_arrival(pair
     assert [d.msg.seq for d in rx.recv(timeout=0)] == [2, 5]
 
 
-def test_realtime_delay_wakes_recv_when_the_message_falls_due(pair):
+@pytest.mark.parametrize("wake", [False, True], ids=["callbacks", "waker"])
+def test_realtime_delay_wakes_recv_when_the_message_falls_due(pair, wake):
     rx, tx = pair
-    sub = rx.subscribe(rx.topics.cmd(0), Cmd)
+    sub = rx.subscribe(rx.topics.cmd(0), Cmd, wake=wake)
     rx.announce()
     assert tx.watch_alive().wait_for({"rx"}, WAIT)
     rx.set_receive_filter(lambda key, msg, now: [(now + 0.3, msg)])
@@ -314,3 +323,59 @@ def test_stop_request_ends_recv_but_not_a_presence_wait(pair):
     assert rx.recv(timeout=WAIT) == [] and time.monotonic() - t0 < 1.0
     tx.close()  # a stopping supervisor must still be able to wait for its children to leave
     assert watch.wait_for({"tx"}, WAIT, present=False)
+
+
+# -- the waker: a loop sleeping in one subscription's Zenoh channel --------------------------
+
+def test_waker_gets_its_samples_in_order_and_every_other_wake_source_reaches_it(pair, net):
+    rx, tx = pair
+    cmds = rx.subscribe(rx.topics.cmd(), Cmd, n_robots=4, wake=True)
+    states = rx.subscribe(rx.topics.state(0), State)  # a callback subscription beside it
+    watch = rx.watch_alive()
+    rx.announce()
+    assert watch.wait_for({"tx"}, WAIT)
+    pub_cmd, pub_state = tx.publisher(tx.topics.cmd(1), Cmd), tx.publisher(tx.topics.state(0), State)
+
+    t0 = time.monotonic()  # a timeout (the alarm thread's kick), nothing received
+    assert cmds.recv(timeout=0.2) == [] and 0.15 < time.monotonic() - t0 < 2.0  # (Bus.recv would
+    # also return at the presence changes still coming from the watch's history)
+
+    for k in range(50):  # the waker's own samples, in order, counted once taken
+        pub_cmd.put(cmd(k, 1))
+    got = collect(rx, 50)
+    assert [d.msg.tick for d in got] == list(range(50)) and all(d.key == pub_cmd.key for d in got)
+    assert rx.received[pub_cmd.key] == 50 and cmds.poll() == []
+
+    def woken_by(action, recv=rx.recv) -> tuple[list, float]:
+        timer = threading.Timer(0.2, action)
+        timer.start()
+        t0 = time.monotonic()
+        out = recv(timeout=WAIT)  # sleeping in the cmd channel; WAIT = 15 s
+        timer.join()
+        return out, time.monotonic() - t0
+
+    out, took = woken_by(lambda: pub_state.put(State(tick=0, t=0.0, robot=0, p=(1, 2), v=(0, 0))))
+    assert [type(d.msg).__name__ for d in out] == ["State"] and took < 5.0  # another subscription
+    assert states.poll() == []
+    late = []
+    out, took = woken_by(lambda: late.append(Bus("late", net[0], connect=[net[1]])) or late[0].announce())
+    try:
+        assert out == [] and took < 5.0  # a liveliness token came: the loop re-checks who is alive
+    finally:
+        for b in late:
+            b.close()
+    assert watch.wait_for({"late"}, WAIT, present=False)
+    out, took = woken_by(rx.request_stop, cmds.recv)  # a stop request from another thread
+    # (cmds.recv: a subscription's recv does not return at presence changes, only at its own
+    # samples, a stop or its timeout)
+    assert out == [] and rx.stopping and took < 5.0
+
+
+def test_one_waker_per_bus_with_whole_chunk_wildcards_only(pair):
+    rx, _ = pair
+    with pytest.raises(ValueError, match="whole-chunk wildcards"):
+        rx.subscribe(rx.topics.prefix + "/robot/dri$*/cmd", Cmd, wake=True)
+    rx.subscribe(rx.topics.cmd(), Cmd, wake=True)
+    with pytest.raises(ValueError, match="already this bus's waker"):
+        rx.subscribe(rx.topics.state(), State, wake=True)
+    rx.subscribe(rx.topics.state(), State)  # a callback subscription is still fine

@@ -1,16 +1,16 @@
-"""common.bus.Wake: threading.Event's semantics on one lock (the node loop's sleep)."""
+"""common.bus.Wake: threading.Event's semantics on one lock (the node loop's sleep), and Alarm."""
 
 import threading
 import time
 
-from common.bus import Wake
+from common.bus import Alarm, Wake
 
 
 def test_raised_stays_raised_until_cleared():
     w = Wake()
     assert not w.is_set() and w.wait(0.0) is False
-    w.set()
-    w.set()  # raising twice is one raise
+    assert w.set() is True
+    assert w.set() is False  # raising twice is one raise (the second says so: no second kick)
     assert w.is_set() and w.wait(0.0) is True and w.wait(None) is True  # waiting does not lower it
     w.clear()
     w.clear()
@@ -37,3 +37,60 @@ def test_a_raise_racing_the_waiter_is_never_lost():
         assert w.wait(5.0) is True
         t.join()
         assert w.is_set()
+
+
+# -- Alarm: the timeout of a loop sleeping in a Zenoh channel --------------------------------
+
+class Fired:
+    def __init__(self):
+        self.at: list[float] = []
+        self.event = threading.Event()
+
+    def __call__(self):
+        self.at.append(time.monotonic())
+        self.event.set()
+
+
+def test_alarm_fires_once_at_its_deadline():
+    fired = Fired()
+    alarm = Alarm(fired)
+    try:
+        due = time.monotonic() + 0.05
+        alarm.arm(due)
+        assert fired.event.wait(5.0)
+        time.sleep(0.1)
+        assert len(fired.at) == 1 and fired.at[0] >= due
+    finally:
+        alarm.close()
+
+
+def test_a_disarmed_or_rearmed_later_alarm_does_not_fire_early():
+    fired = Fired()
+    alarm = Alarm(fired)
+    try:
+        alarm.arm(time.monotonic() + 0.05)
+        alarm.disarm()  # the wait ended sooner (a sample came)
+        time.sleep(0.15)
+        assert fired.at == []
+        alarm.arm(time.monotonic() + 0.05)
+        later = time.monotonic() + 0.3
+        alarm.arm(later)  # the loop's next wait, armed without waking the thread
+        assert fired.event.wait(5.0)
+        assert fired.at[0] >= later
+    finally:
+        alarm.close()
+
+
+def test_an_earlier_deadline_wakes_the_alarm_thread():
+    fired = Fired()
+    alarm = Alarm(fired)
+    try:
+        alarm.arm(time.monotonic() + 60.0)  # the thread sleeps for a minute
+        time.sleep(0.05)
+        t0 = time.monotonic()
+        alarm.arm(t0 + 0.05)
+        assert fired.event.wait(5.0)
+        assert t0 + 0.05 <= fired.at[0] < t0 + 2.0
+    finally:
+        alarm.close()
+    assert not alarm._thread.is_alive()
