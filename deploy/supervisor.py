@@ -309,9 +309,12 @@ class Supervisor:
 class Books:
     """The run's bookkeeping from ground truth (world/truth) and controller/status."""
 
+    BATCH = 256  # truth ticks kept before they go into the metrics (one numpy pass for all)
+
     def __init__(self, sc: Scenario, hold_s: float):
         self.sc, self.hold = sc, hold_s
-        self.metrics = RunMetrics(sc)
+        self._metrics = RunMetrics(sc)
+        self._truths: list = []  # taken, not yet in the metrics
         self.radii = np.array([o.radius for o in sc.obstacles])
         self.t = 0.0
         self.last_tick = -1
@@ -330,6 +333,24 @@ class Books:
         self.final_P: list | None = None
 
     @property
+    def metrics(self) -> RunMetrics:
+        """The safety books up to the last truth taken."""
+        self._flush()
+        return self._metrics
+
+    def _flush(self) -> None:
+        """The truths taken since the last flush into the metrics, in one update_many."""
+        if not self._truths:
+            return
+        ms, self._truths = self._truths, []
+        P = np.array([m.robots for m in ms], float).transpose(0, 2, 1)
+        Q = np.array([m.obstacles for m in ms], float).reshape(len(ms), -1, 2).transpose(0, 2, 1)
+        self._metrics.update_many(
+            np.array([m.t for m in ms]), P, Q, self.radii[: Q.shape[2]], np.zeros(len(ms), bool),
+            physics_contacts={k: np.array([getattr(m, f"contact_{k}") for m in ms])
+                              for k in ("agent_agent", "agent_obstacle", "object_obstacle")})
+
+    @property
     def min_d(self) -> float:
         v = [x for x in (self.metrics.min_dist["agent_agent"], self.metrics.min_dist["agent_obstacle"])
              if np.isfinite(x)]
@@ -346,11 +367,11 @@ class Books:
             self.first_wall = self.first_wall or now
             self.last_wall = now
             self.last_tick, self.t = m.tick, m.t
-            P = np.array(m.robots, float).T
-            Q = np.array(m.obstacles, float).T.reshape(2, -1)
-            self.metrics.update(m.t, P, Q, self.radii[: Q.shape[1]], False, physics_contacts={
-                "agent_agent": m.contact_agent_agent, "agent_obstacle": m.contact_agent_obstacle,
-                "object_obstacle": m.contact_object_obstacle})
+            if self._truths and len(m.obstacles) != len(self._truths[0].obstacles):
+                self._flush()  # a batch holds one obstacle count
+            self._truths.append(m)
+            if len(self._truths) >= self.BATCH:
+                self._flush()
             self.max_strain = max(self.max_strain, m.max_strain)
             if self.end_tick is None and m.t >= self.sc.t_max - 1e-9:
                 self.end_tick = m.tick
