@@ -444,6 +444,7 @@ class Books:
                                       "sched": stats.get(c.name, {}).get("sched")}
                              for c in sup.children},
                 "cpu_latency": sup.cpu_latency.state,
+                "supervisor_cpu_s": round(time.process_time(), 3),
                 "restarts": sum(c.restarts for c in sup.children),
                 "rejected": int(sum(sum(v.get("rejected", {}).values()) for v in stats.values())),
                 "state_to_cmd_ms": {"p50": round(float(np.median(lat_p50)), 4) if lat_p50 else None,

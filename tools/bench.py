@@ -86,10 +86,11 @@ REPEATS = 3  # lockstep pairs (with / without recorder) per `bench stack`
 
 
 def cpu_per_tick(summary: dict) -> dict[str, float]:
-    """CPU ms per control tick of each node (all its threads, start-up included)."""
+    """CPU ms per control tick of each node and of the supervisor (all threads, start-up included)."""
     ticks = max(round(summary["t_end"] / summary["dt"]), 1)
-    return {name: round(1e3 * svc["cpu_s"] / ticks, 3) for name, svc in summary["stack"]["services"].items()
-            if svc.get("cpu_s") is not None}
+    cpu_s = {name: svc.get("cpu_s") for name, svc in summary["stack"]["services"].items()}
+    cpu_s["supervisor"] = summary["stack"].get("supervisor_cpu_s")
+    return {name: round(1e3 * s / ticks, 3) for name, s in cpu_s.items() if s is not None}
 
 
 def scheduling(summary: dict) -> dict[str, str | None]:

@@ -30,6 +30,8 @@ def test_bench_stack_writes_the_fields_the_issue_asks_for(tmp_path):
         rec = records[name]
         assert rec["lockstep_rtf"] > 0 and len(rec["lockstep_rtf_runs"]) == 1
         assert set(rec["hops_ms"]) >= {"world->driver", "driver->controller", "controller->driver", "driver->world"}
+        cpu = rec["cpu_ms_per_tick"]  # every node's and the supervisor's own CPU (it shares the cores)
+        assert {"world", "controller", "supervisor"} <= set(cpu) and all(v > 0 for v in cpu.values())
     tl = records["paper-s1/lockstep"]["tick_timeline_ms"]  # from the recording's stamps
     assert tl["ticks"] > 0
     assert 0 <= tl["odom_last"] < tl["state_last"] < tl["cmd_first"] < tl["act_last"] < tl["next_tick"]
