@@ -335,6 +335,8 @@ def test_waker_gets_its_samples_in_order_and_every_other_wake_source_reaches_it(
     rx.announce()
     assert watch.wait_for({"tx"}, WAIT)
     pub_cmd, pub_state = tx.publisher(tx.topics.cmd(1), Cmd), tx.publisher(tx.topics.state(0), State)
+    seen_remotely = []  # every sample the other session gets: kicks must never leave rx's process
+    spy = tx.session.declare_subscriber(tx.topics.all(), lambda smp: seen_remotely.append(str(smp.key_expr)))
 
     t0 = time.monotonic()  # a timeout (the alarm thread's kick), nothing received
     assert cmds.recv(timeout=0.2) == [] and 0.15 < time.monotonic() - t0 < 2.0  # (Bus.recv would
@@ -369,6 +371,9 @@ def test_waker_gets_its_samples_in_order_and_every_other_wake_source_reaches_it(
     # (cmds.recv: a subscription's recv does not return at presence changes, only at its own
     # samples, a stop or its timeout)
     assert out == [] and rx.stopping and took < 5.0
+    time.sleep(0.2)
+    spy.undeclare()
+    assert seen_remotely == [pub_cmd.key] * 50 + [pub_state.key]  # tx's own puts, no kick
 
 
 def test_one_waker_per_bus_with_whole_chunk_wildcards_only(pair):
