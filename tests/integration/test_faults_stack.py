@@ -44,7 +44,8 @@ key = "obstacles/tracks"
 drop = 0.2
 delay = 3
 """
-WALL_CLOCK = {"wall_s", "realtime_factor", "tick_ms", "qp_ms", "pids", "state_to_cmd_ms", "hops_ms", "cpu_s"}
+WALL_CLOCK = {"wall_s", "realtime_factor", "tick_ms", "qp_ms", "pids", "state_to_cmd_ms", "hops_ms", "cpu_s",
+              "supervisor_cpu_s"}
 
 
 def without_wall_clock(x):
