@@ -181,21 +181,27 @@ def test_garbage_is_counted_per_key_logged_rate_limited_and_never_raised(net, sp
     assert lines[0].startswith("service=echo event=rejected key=" + key)
 
 
+def signalled_child(net, spawn, extra: list[str], sig) -> tuple[subprocess.Popen, int, bool]:
+    """Start an echo child, wait until it is alive, send it sig: (child, exit code, token gone)."""
+    ns, ep = net
+    with Bus("supervisor", ns, listen=[ep]) as bus:
+        alive = bus.watch_alive()
+        child = spawn("echo", ns, "echo", connect=ep, extra=extra)
+        assert alive.wait_for({"echo"}, WAIT)
+        os.kill(child.pid, sig)
+        code = exits_within(child, 5.0)
+        return child, code, alive.wait_for({"echo"}, WAIT, present=False)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 @pytest.mark.parametrize("wake", [[], ["--wake"]], ids=["callbacks", "waker"])
 def test_child_with_subscriber_exits_promptly_on_signal(net, spawn, sig, wake):
     # waker: the signal arrives while the loop sleeps in Zenoh's channel (its handler runs
     # there and kicks the channel)
-    ns, ep = net
-    with Bus("supervisor", ns, listen=[ep]) as bus:
-        alive = bus.watch_alive()
-        child = spawn("echo", ns, "echo", connect=ep, extra=wake)
-        assert alive.wait_for({"echo"}, WAIT)
-        os.kill(child.pid, sig)
-        assert exits_within(child, 5.0) == 0
-        assert alive.wait_for({"echo"}, WAIT, present=False)
-        assert json.loads(read(child.out).strip().splitlines()[-1])["rejected"] == {}
-        assert "event=bus_closed" in read(child.err)
+    child, code, gone = signalled_child(net, spawn, wake, sig)
+    assert code == 0 and gone
+    assert json.loads(read(child.out).strip().splitlines()[-1])["rejected"] == {}
+    assert "event=bus_closed" in read(child.err)
 
 
 @pytest.mark.parametrize("flags,sig", [(["--no-close"], signal.SIGTERM),
@@ -205,14 +211,8 @@ def test_child_with_subscriber_exits_promptly_on_signal(net, spawn, sig, wake):
 def test_child_exits_even_without_close_or_without_our_handlers(net, spawn, flags, sig):
     # --no-close: the exit hook closes the session (else the interpreter hangs at exit);
     # --no-signals: Ctrl-C raises KeyboardInterrupt out of recv and the finally closes.
-    ns, ep = net
-    with Bus("supervisor", ns, listen=[ep]) as bus:
-        alive = bus.watch_alive()
-        child = spawn("echo", ns, "echo", connect=ep, extra=flags)
-        assert alive.wait_for({"echo"}, WAIT)
-        os.kill(child.pid, sig)
-        exits_within(child, 5.0)
-        assert "event=bus_closed" in read(child.err)
+    child, _, gone = signalled_child(net, spawn, flags, sig)
+    assert gone and "event=bus_closed" in read(child.err)
 
 
 # -- in-process, two real sessions: filter, clock, latest-only, limits ----------------------
@@ -348,19 +348,25 @@ def test_waker_gets_its_samples_in_order_and_every_other_wake_source_reaches_it(
     assert [d.msg.tick for d in got] == list(range(50)) and all(d.key == pub_cmd.key for d in got)
     assert rx.received[pub_cmd.key] == 50 and cmds.poll() == []
 
-    def woken_by(action, recv=rx.recv) -> tuple[list, float]:
+    def woken_by(action, recv=rx.recv, until=lambda out: True) -> tuple[list, float]:
+        """Sleep in the cmd channel (WAIT = 15 s) while another thread does action after 0.2 s.
+        until: recv again while it is False (Bus.recv also returns, empty, at a presence change)."""
         timer = threading.Timer(0.2, action)
         timer.start()
         t0 = time.monotonic()
-        out = recv(timeout=WAIT)  # sleeping in the cmd channel; WAIT = 15 s
+        out = recv(timeout=WAIT)
+        while not until(out) and time.monotonic() - t0 < WAIT:
+            out = recv(timeout=WAIT)
         timer.join()
         return out, time.monotonic() - t0
 
-    out, took = woken_by(lambda: pub_state.put(State(tick=0, t=0.0, robot=0, p=(1, 2), v=(0, 0))))
+    out, took = woken_by(lambda: pub_state.put(State(tick=0, t=0.0, robot=0, p=(1, 2), v=(0, 0))),
+                         until=bool)
     assert [type(d.msg).__name__ for d in out] == ["State"] and took < 5.0  # another subscription
     assert states.poll() == []
     late = []
-    out, took = woken_by(lambda: late.append(Bus("late", net[0], connect=[net[1]])) or late[0].announce())
+    out, took = woken_by(lambda: late.append(Bus("late", net[0], connect=[net[1]])) or late[0].announce(),
+                         until=lambda out: "late" in watch.alive)
     try:
         assert out == [] and took < 5.0  # a liveliness token came: the loop re-checks who is alive
     finally:

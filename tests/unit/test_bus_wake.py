@@ -3,6 +3,8 @@
 import threading
 import time
 
+import pytest
+
 from common.bus import Alarm, Wake
 
 
@@ -51,46 +53,43 @@ class Fired:
         self.event.set()
 
 
-def test_alarm_fires_once_at_its_deadline():
+@pytest.fixture
+def alarm():
+    """(Alarm, what it fired); the alarm's thread is stopped and joined afterwards."""
     fired = Fired()
-    alarm = Alarm(fired)
-    try:
-        due = time.monotonic() + 0.05
-        alarm.arm(due)
-        assert fired.event.wait(5.0)
-        time.sleep(0.1)
-        assert len(fired.at) == 1 and fired.at[0] >= due
-    finally:
-        alarm.close()
+    a = Alarm(fired)
+    yield a, fired
+    a.close()
+    assert not a._thread.is_alive()
 
 
-def test_a_disarmed_or_rearmed_later_alarm_does_not_fire_early():
-    fired = Fired()
-    alarm = Alarm(fired)
-    try:
-        alarm.arm(time.monotonic() + 0.05)
-        alarm.disarm()  # the wait ended sooner (a sample came)
-        time.sleep(0.15)
-        assert fired.at == []
-        alarm.arm(time.monotonic() + 0.05)
-        later = time.monotonic() + 0.3
-        alarm.arm(later)  # the loop's next wait, armed without waking the thread
-        assert fired.event.wait(5.0)
-        assert fired.at[0] >= later
-    finally:
-        alarm.close()
+def test_alarm_fires_once_at_its_deadline(alarm):
+    alarm, fired = alarm
+    due = time.monotonic() + 0.05
+    alarm.arm(due)
+    assert fired.event.wait(5.0)
+    time.sleep(0.1)
+    assert len(fired.at) == 1 and fired.at[0] >= due
 
 
-def test_an_earlier_deadline_wakes_the_alarm_thread():
-    fired = Fired()
-    alarm = Alarm(fired)
-    try:
-        alarm.arm(time.monotonic() + 60.0)  # the thread sleeps for a minute
-        time.sleep(0.05)
-        t0 = time.monotonic()
-        alarm.arm(t0 + 0.05)
-        assert fired.event.wait(5.0)
-        assert t0 + 0.05 <= fired.at[0] < t0 + 2.0
-    finally:
-        alarm.close()
-    assert not alarm._thread.is_alive()
+def test_a_disarmed_or_rearmed_later_alarm_does_not_fire_early(alarm):
+    alarm, fired = alarm
+    alarm.arm(time.monotonic() + 0.05)
+    alarm.disarm()  # the wait ended sooner (a sample came)
+    time.sleep(0.15)
+    assert fired.at == []
+    alarm.arm(time.monotonic() + 0.05)
+    later = time.monotonic() + 0.3
+    alarm.arm(later)  # the loop's next wait, armed without waking the thread
+    assert fired.event.wait(5.0)
+    assert fired.at[0] >= later
+
+
+def test_an_earlier_deadline_wakes_the_alarm_thread(alarm):
+    alarm, fired = alarm
+    alarm.arm(time.monotonic() + 60.0)  # the thread sleeps for a minute
+    time.sleep(0.05)
+    t0 = time.monotonic()
+    alarm.arm(t0 + 0.05)
+    assert fired.event.wait(5.0)
+    assert t0 + 0.05 <= fired.at[0] < t0 + 2.0
