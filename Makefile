@@ -23,8 +23,8 @@ test: $(STAMP)
 	@$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 bench: $(STAMP)
-	@$(BIN)/flexform bench controller --json docs/bench-controller.json
-	@$(BIN)/flexform bench stack --json docs/bench-stack.json
+	@$(BIN)/flexform bench controller --wait-idle 1 --json docs/bench-controller.json
+	@$(BIN)/flexform bench stack --wait-idle 1 --json docs/bench-stack.json
 
 lint: $(STAMP)
 	@$(BIN)/ruff check .

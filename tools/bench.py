@@ -175,14 +175,48 @@ def _stack_row(r: dict) -> str:
     return line
 
 
-def machine() -> dict:
+def machine(load_at_start: list[float] | None) -> dict:
     import os
 
     return {"date": time.strftime("%Y-%m-%d"), "python": platform.python_version(),
-            "machine": platform.machine(), "cpus": os.cpu_count(), "processor": platform.processor() or None}
+            "machine": platform.machine(), "cpus": os.cpu_count(), "processor": platform.processor() or None,
+            "load_avg_at_start": load_at_start}
+
+
+IDLE_WAIT_S = 600.0
+
+
+def load_average() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages (None where the OS has none)."""
+    import os
+
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
+
+
+def wait_idle(limit: float, timeout: float = IDLE_WAIT_S, poll: float = 5.0, load=load_average,
+              sleep=time.sleep) -> bool:
+    """Wait until the 1-minute load average is at most limit; False (said) if it never was."""
+    waited = 0.0
+    while (now := load()) is not None and now[0] > limit:
+        if waited >= timeout:
+            print(f"machine not idle: load average {now[0]} > {limit} after {waited:.0f} s; measuring anyway "
+                  "(the records carry the load)", flush=True)
+            return False
+        if waited == 0.0:
+            print(f"waiting for the load average to fall to {limit} (now {now[0]})", flush=True)
+        sleep(poll)
+        waited += poll
+    return True
 
 
 def main(args) -> int:
+    if getattr(args, "wait_idle", None) is not None:
+        wait_idle(args.wait_idle)
+    load_at_start = load_average()
+    print(f"load average at start: {load_at_start}", flush=True)
     if args.what == "controller":
         records = controller_records(quick=args.quick)
     elif args.what == "stack":
@@ -191,7 +225,7 @@ def main(args) -> int:
         raise SystemExit(2)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        m = machine()
+        m = machine(load_at_start)
         Path(args.json).write_text(json.dumps([{**r, "machine": m} for r in records], indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0

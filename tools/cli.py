@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -116,6 +117,17 @@ def _check_faults_file(path: Path) -> None:
     load_faults(path)
 
 
+def load_limit(text: str) -> float:
+    """--wait-idle's LOAD: a finite load average >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a load average (a finite number >= 0)")
+    return value
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from tools import bench
 
@@ -164,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("what", choices=("controller", "stack"), help="which benchmark")
     b.add_argument("--json", metavar="FILE", help="also write the records as JSON")
     b.add_argument("--quick", action="store_true", help="fewer ticks (a smoke run, not for docs)")
+    b.add_argument("--wait-idle", metavar="LOAD", type=load_limit,
+                   help="first wait (up to 10 min) until the 1-minute load average is at most LOAD")
     b.set_defaults(func=cmd_bench)
 
     import importlib
