@@ -63,7 +63,11 @@ def main(argv: list[str] | None = None) -> int:
         pub_truth = bus.publisher(T.truth(), Truth)
         pub_sheet = bus.publisher(T.sheet(), Sheet)  # reliable: recordings must be complete
         pub_event = bus.publisher(T.events(), Event)
-        act_sub = bus.subscribe(T.actuation(), Actuation, n_robots=n, wake=True)
+        # Lockstep: the actuations are what the loop waits for, so they wake it straight from
+        # Zenoh's channel. Realtime: the wall clock is, and a bus timeout on a waker comes from
+        # its alarm thread (tick start jitter p50 / p99 0.51-0.60 / 0.63-1.82 ms in 5 runs, vs
+        # 0.47-0.49 / 0.67-0.77 with a timed wait), so the actuations take the callback path.
+        act_sub = bus.subscribe(T.actuation(), Actuation, n_robots=n, wake=not args.realtime)
         alive = bus.watch_alive("driver-*")
         bus.announce()
         log.info("event=start pid=%d mode=%s n=%d dt=%g", os.getpid(),
