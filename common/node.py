@@ -249,6 +249,40 @@ class Window:
         return {"p50": p50, "p99": p99, "n": n}
 
 
+class Histogram:
+    """A non-negative ms series in fixed bins: O(1) a sample, percentiles over the whole run.
+
+    Percentiles are the upper edge of the bin that holds them (``bin_ms`` resolution), never
+    above the largest sample; samples past ``top_ms`` share the last bin (max stays exact).
+    """
+
+    def __init__(self, bin_ms: float = 0.05, top_ms: float = 50.0):
+        self.bin_ms = bin_ms
+        self.counts = [0] * (int(round(top_ms / bin_ms)) + 1)
+        self.n, self.max = 0, 0.0
+
+    def add(self, ms: float) -> None:
+        ms = max(ms, 0.0)
+        self.n += 1
+        self.max = max(self.max, ms)
+        self.counts[min(int(ms / self.bin_ms), len(self.counts) - 1)] += 1
+
+    def summary(self) -> dict:
+        """{"p50", "p99", "max", "n"} in ms (None when empty)."""
+        if not self.n:
+            return {"p50": None, "p99": None, "max": None, "n": 0}
+
+        def q(p: float) -> float:
+            want, acc = p * self.n, 0
+            for i, c in enumerate(self.counts):
+                acc += c
+                if acc >= want:
+                    return round(min((i + 1) * self.bin_ms, self.max), 3)
+            return round(self.max, 3)
+
+        return {"p50": q(0.50), "p99": q(0.99), "max": round(self.max, 3), "n": self.n}
+
+
 def _linear(a, q: float) -> float:
     """The q-quantile of sorted a, interpolated as np.percentile's default ("linear")."""
     pos = q * (len(a) - 1)

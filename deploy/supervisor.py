@@ -450,6 +450,7 @@ class Books:
                 "state_to_cmd_ms": {"p50": round(float(np.median(lat_p50)), 4) if lat_p50 else None,
                                     "p99": round(float(max(lat_p99)), 4) if lat_p99 else None},
                 "deadline_misses": world.get("late_ticks", 0),
+                "tick_start_late_ms": world.get("tick_start_late_ms"),
                 "absent_robot_ticks": world.get("absent_robot_ticks", 0),
                 "hops_ms": combine_hops(stats),
                 "digests": self.digests(stats),

@@ -159,6 +159,7 @@ def stack_records(quick: bool = False) -> list[dict]:
                     "state_to_cmd_ms_p50": st["state_to_cmd_ms"]["p50"],
                     "state_to_cmd_ms_p99": st["state_to_cmd_ms"]["p99"],
                     "deadline_misses": st["deadline_misses"], "hops_ms": st.get("hops_ms"),
+                    "tick_start_late_ms": st.get("tick_start_late_ms"),
                     "sched": scheduling(s), "cpu_latency": st.get("cpu_latency")})
     print(_stack_row(records[-1]), flush=True)
     return records
@@ -169,6 +170,9 @@ def _stack_row(r: dict) -> str:
     rtf = r.get("lockstep_rtf") or r.get("realtime_factor")
     line = (f"{r['name']:<28} rtf={rtf}  state->cmd p50={r['state_to_cmd_ms_p50']} ms "
             f"p99={r['state_to_cmd_ms_p99']} ms  hops p50/p99 ms: {hops}")
+    if late := r.get("tick_start_late_ms"):
+        line += (f"\n    tick start lateness (the world's loop against its schedule): p50 {late['p50']} ms  "
+                 f"p99 {late['p99']} ms  max {late['max']} ms  deadline misses {r.get('deadline_misses')}")
     if tl := r.get("tick_timeline_ms"):
         line += "\n    tick timeline, ms after the world's first put (p50): " + "  ".join(
             f"{k} {v:.2f}" for k, v in tl.items() if k != "ticks")

@@ -18,7 +18,15 @@ import numpy as np
 
 from common.bus import Bus
 from common.messages import Actuation, Clock, Detection, Detections, Event, Odom, Sheet, Truth
-from common.node import Hops, StatsFile, fault_counts, load_or_exit, node_parser, setup_logging
+from common.node import (
+    Histogram,
+    Hops,
+    StatsFile,
+    fault_counts,
+    load_or_exit,
+    node_parser,
+    setup_logging,
+)
 from services.world.core import World
 
 SERVICE = "world"
@@ -53,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         def snapshot() -> dict:
             return {"service": SERVICE, "tick": world.tick, "t": world.t, "absent_robot_ticks": absent_ticks,
                     "rejected": dict(bus.rejected), "faults": fault_counts(bus),
-                    "wall_s": time.monotonic() - t_wall0, "late_ticks": late_ticks, "hops_ms": hops.summary()}
+                    "wall_s": time.monotonic() - t_wall0, "late_ticks": late_ticks, "hops_ms": hops.summary(),
+                    "tick_start_late_ms": lateness.summary() if args.realtime else None}
 
         bus.install_signal_handlers()
         T = bus.topics
@@ -91,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         got_at = np.zeros(n)  # wall time it arrived (realtime staleness)
         absent_ticks = 0
         late_ticks = 0  # realtime: ticks that started more than half a period late
+        lateness = Histogram()  # realtime: how late each tick's loop started, ms
         t_wall0 = time.monotonic()
 
         hops = Hops()
@@ -129,7 +139,9 @@ def main(argv: list[str] | None = None) -> int:
                 pub_event.put(Event(tick=k, t=t, kind="contact", detail=str(tr.counts)))
             stats.write(snapshot)  # the counters up to the last step, as before this tick's wait
             if args.realtime:
-                late_ticks += int(time.monotonic() - (t_wall0 + k * dt) > 0.5 * dt)
+                late = time.monotonic() - (t_wall0 + k * dt)
+                late_ticks += int(late > 0.5 * dt)
+                lateness.add(late * 1e3)
                 deadline = t_wall0 + (k + 1) * dt
                 while not bus.stopping and (left := deadline - time.monotonic()) > 0:
                     take(act_sub.recv(timeout=left))

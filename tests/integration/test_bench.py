@@ -39,4 +39,6 @@ def test_bench_stack_writes_the_fields_the_issue_asks_for(tmp_path):
     assert "recorder" in records["paper-s1/lockstep"]["sched"]
     assert "recorder" not in records["paper-s1/lockstep-no-recorder"]["sched"]
     assert records["paper-s1/realtime"]["lockstep_rtf"] is None
+    assert records["paper-s1/realtime"]["tick_start_late_ms"]["n"] > 0
+    assert "tick start lateness" in r.stdout
     assert "recorder cost:" in r.stdout

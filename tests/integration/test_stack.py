@@ -78,6 +78,8 @@ def test_realtime_keeps_wall_clock_pace(tmp_path):
     assert 0.95 <= s["stack"]["realtime_factor"] <= 1.05
     assert s["stack"]["state_to_cmd_ms"]["p50"] is not None
     assert "deadline_misses" in s["stack"]
+    late = s["stack"]["tick_start_late_ms"]  # the world's pacing, the whole run
+    assert late["n"] > 3000 and 0 <= late["p50"] <= late["p99"] <= late["max"]
 
 
 @pytest.mark.parametrize("victim", ["driver-2", "controller", "tracker"])

@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from common.node import Hops, Window
+from common.node import Histogram, Hops, Window
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 49, 50, 51, 137])
@@ -36,3 +36,24 @@ def test_hops_keep_one_window_per_hop_in_ms():
     # bound leaves room for a scheduler pause on a loaded CI machine. It fails if Hops stopped
     # converting ns to ms (p50 would be ~2e6 or ~2e-3) or lost a sample.
     assert 1.0 <= s["a->b"]["p50"] < 10.0 and s["a->b"]["p99"] >= s["a->b"]["p50"]
+
+
+def test_histogram_percentiles_are_bin_edges_over_the_whole_series():
+    h = Histogram(bin_ms=0.1, top_ms=5.0)
+    assert h.summary() == {"p50": None, "p99": None, "max": None, "n": 0}
+    for ms in [0.05] * 60 + [0.25] * 39 + [7.5]:  # 100 samples, one past the top bin
+        h.add(ms)
+    h.add(-0.01)  # a loop that started early counts as on time
+    s = h.summary()
+    assert s["n"] == 101 and s["max"] == 7.5
+    assert s["p50"] == 0.1  # the bin [0, 0.1) holds the median (61 of 101)
+    assert s["p99"] == 0.3  # 100 of 101 are at or below the bin [0.2, 0.3)
+    h.add(7.5)
+    h.add(7.5)
+    assert h.summary()["p99"] == 5.1  # the top bin [5.0, inf) reports its edge, below max
+
+
+def test_histogram_never_reports_a_percentile_above_its_largest_sample():
+    h = Histogram(bin_ms=0.05)
+    h.add(0.012)
+    assert h.summary() == {"p50": 0.012, "p99": 0.012, "max": 0.012, "n": 1}
