@@ -364,9 +364,13 @@ def test_waker_gets_its_samples_in_order_and_every_other_wake_source_reaches_it(
                          until=bool)
     assert [type(d.msg).__name__ for d in out] == ["State"] and took < 5.0  # another subscription
     assert states.poll() == []
-    late = []
-    out, took = woken_by(lambda: late.append(Bus("late", net[0], connect=[net[1]])) or late[0].announce(),
-                         until=lambda out: "late" in watch.alive)
+    late: list[Bus] = []
+
+    def a_node_joins() -> None:  # a third session whose liveliness token rx watches
+        late.append(Bus("late", net[0], connect=[net[1]]))
+        late[0].announce()
+
+    out, took = woken_by(a_node_joins, until=lambda out: "late" in watch.alive)
     try:
         assert out == [] and took < 5.0  # a liveliness token came: the loop re-checks who is alive
     finally:
