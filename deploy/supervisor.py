@@ -29,6 +29,8 @@ import numpy as np
 from common.config import ProcessSpec, Scenario, Stack
 from common.metrics import RunMetrics, tick_stats
 from common.node import ENV_RT_PRIORITY, CpuLatency, set_rt_priority
+from common.scene_check import target_problems
+from common.verdict import held, run_exit_code
 from tools.sim import SCHEMA_VERSION
 
 EXIT_OK, EXIT_UNSAFE, EXIT_BAD_INPUT, EXIT_SERVICE_FAILED = 0, 1, 2, 3
@@ -300,8 +302,7 @@ class Supervisor:
         s["stack"]["realtime_factor"] = round(book.t / run_wall, 3) if run_wall > 0 else None
         (self.run_dir / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
         if code is None:
-            safe = not any(s["violations"].values()) and not any(s["contacts"].values())
-            code = EXIT_OK if (s["reached"] and safe and not self.interrupted) else EXIT_UNSAFE
+            code = run_exit_code(s)
         self.say(f"event=end code={code} reached={s['reached']} interrupted={self.interrupted}")
         return code
 
@@ -387,7 +388,7 @@ class Books:
             else:
                 self.t_reached = None
             # decided from message content alone, so a lockstep run ends on the same tick every time
-            if self.end_tick is None and self.t_reached is not None and m.t - self.t_reached >= self.hold - 1e-9:
+            if self.end_tick is None and held(m.t, self.t_reached, self.hold):
                 self.end_tick = m.tick
         elif isinstance(m, Event) and m.kind == "done":
             self.done = True
@@ -463,9 +464,13 @@ class Books:
     def outcome(self) -> dict:
         """What the run achieved, from the books alone (summary.json and `flexform report` share it)."""
         st = self.last_status
+        target = target_problems(self.sc)
         return {
-            "reached": self.t_reached is not None and st is not None and st.t - self.t_reached >= self.hold,
+            # the same rule as the end of the run (take), so a run ended by the hold is reached
+            "reached": st is not None and held(st.t, self.t_reached, self.hold),
             "t_reached": None if self.t_reached is None else round(self.t_reached, 4),
+            "target_feasible": not target,
+            "target_problems": target,
             "t_end": round(self.t, 4),
             "final": {"gamma": st.gamma, "e_s": st.e_s, "e_theta": st.e_theta, "e_g": st.e_g_norm,
                       "P": self.final_P} if st else None,

@@ -1,7 +1,9 @@
 """The `flexform` command line. Each subcommand imports its tool lazily.
 
-Exit codes: 0 success, 1 run finished but not reached / unsafe, 2 bad input
-(arguments, config files), 3 a service failed past its restart budget.
+Exit codes (common/verdict.py): 0 reached with no violation and no contact (in
+every mode, --no-cbf too; `up`: and not interrupted), 1 run finished otherwise,
+2 bad input (arguments, config files, a start that breaks a CBF bound without
+--allow-unsafe-start), 3 a service failed past its restart budget.
 """
 
 from __future__ import annotations
@@ -14,8 +16,7 @@ import time
 from pathlib import Path
 
 from common.config import ConfigError
-
-EXIT_BAD_INPUT = 2
+from common.verdict import EXIT_BAD_INPUT, run_exit_code
 
 
 class _Parser(argparse.ArgumentParser):
@@ -35,15 +36,23 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from tools.sim import result_table, run_sim, write_outputs
 
     sc = load_scenario(args.scenario)
+    _check_scene(sc, args.allow_unsafe_start)
     res = run_sim(sc, backend=args.backend, form=args.form, cbf=not args.no_cbf, seed=args.seed,
                   progress=not args.quiet)
     out = Path(args.out) if args.out else _default_run_dir(sc.name)
     write_outputs(res, out)
     print(result_table(res.summary))
     print(f"wrote {out}/summary.json and {out}/trajectory.npz")
-    s = res.summary
-    safe = not any(s["violations"].values()) and not any(s["contacts"].values())
-    return 0 if (s["reached"] and (safe or args.no_cbf)) else 1
+    return run_exit_code(res.summary)  # --no-cbf too: exit 0 only for reached, no violation, no contact
+
+
+def _check_scene(sc, allow_unsafe_start: bool) -> None:
+    """Before any process starts: a start that breaks a CBF bound is a ConfigError (exit 2)
+    unless allowed; an unreachable target (and an allowed unsafe start) is a warning line."""
+    from common.scene_check import check_scene
+
+    for line in check_scene(sc, allow_unsafe_start):
+        sys.stderr.write(f"flexform: warning: {line}\n")
 
 
 def cmd_up(args: argparse.Namespace) -> int:
@@ -66,6 +75,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         scenario_arg = args.target
         stack = load_stack(STACK_DIR / f"{args.stack}.toml", scenario=scenario_arg)
     sc = load_scenario(scenario_arg)
+    _check_scene(sc, args.allow_unsafe_start)
     scenario_path = str(resolve_scenario_path(scenario_arg).resolve())
     out = Path(args.out) if args.out else _default_run_dir(sc.name)
     if out.exists() and any(out.iterdir()):
@@ -99,13 +109,13 @@ def cmd_up(args: argparse.Namespace) -> int:
     sup = Supervisor(stack, sc, scenario_path, out, ns=ns, realtime=args.realtime, seed=args.seed,
                      quiet=args.quiet, extra_args=extra, faults=faults, only=only, port=args.port,
                      host=args.host)
-    code = sup.run()
+    sup.run()
     s = json.loads((out / "summary.json").read_text())
     from tools.stack_report import summary_table
 
     print(summary_table(s))
     print(f"run folder: {out}  (summary.json, logs/)")
-    return code
+    return run_exit_code(s)  # the same rule as `flexform sim`, from what summary.json says
 
 
 def _check_faults_file(path: Path) -> None:
@@ -134,6 +144,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return bench.main(args)
 
 
+UNSAFE_START_HELP = ("run even if the start breaks a CBF bound (robots closer than cbf.d_min_agent or "
+                     "farther than cbf.d_max, a robot inside an obstacle's bound): recovery experiments")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="flexform", description="Multi-robot deformable-sheet transport with CBFs, over Zenoh.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -148,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="DIR", help="output folder (default runs/<scenario>-<timestamp>/)")
     s.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--allow-unsafe-start", action="store_true", help=UNSAFE_START_HELP)
     s.set_defaults(func=cmd_sim)
 
     u = sub.add_parser("up", help="run the stack: every service its own process, over Zenoh",
@@ -170,6 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--monitor", action="store_true", help="also run the Rerun monitor (flexform monitor --spawn)")
     u.add_argument("--only", metavar="S,..", help="start only these services (others are brought up elsewhere)")
     u.add_argument("--quiet", action="store_true", help="no live status line")
+    u.add_argument("--allow-unsafe-start", action="store_true", help=UNSAFE_START_HELP)
     u.set_defaults(func=cmd_up)
 
     b = sub.add_parser("bench", help="benchmarks, printed and written as JSON")

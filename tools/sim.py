@@ -16,6 +16,8 @@ import numpy as np
 
 from common.config import Scenario
 from common.metrics import RunMetrics, tick_stats
+from common.scene_check import target_problems
+from common.verdict import why_not_reached
 from services.controller.cbf_rows import KINDS, Obstacles
 from services.controller.core import Controller
 
@@ -103,6 +105,7 @@ def run_sim(sc: Scenario, *, backend: str = "cvxpy", form: str | None = None, cb
     wall = time.perf_counter() - wall0
     traj = {k: np.asarray(v) for k, v in rec.items()}
     st = ctrl.stats
+    target = target_problems(sc)
     summary = {
         "schema_version": SCHEMA_VERSION,
         "scenario": sc.name,
@@ -116,6 +119,8 @@ def run_sim(sc: Scenario, *, backend: str = "cvxpy", form: str | None = None, cb
         "t_max": sc.t_max,
         "reached": metrics.t_reached is not None,
         "t_reached": None if metrics.t_reached is None else round(metrics.t_reached, 4),
+        "target_feasible": not target,
+        "target_problems": target,
         "final": {"gamma": diag.gamma, "e_s": diag.e_s, "e_theta": diag.e_theta,
                   "e_g": round(diag.e_g_norm, 6)},
         **metrics.safety(),
@@ -141,7 +146,7 @@ def result_table(s: dict) -> str:
 
     rows = [
         ("scenario", f"{s['scenario']}  form={s['form']}  backend={s['backend']}  seed={s['seed']}"),
-        ("reached", f"{s['reached']}  t_reached={f(s['t_reached'], 2)} s"),
+        ("reached", f"{s['reached']}  t_reached={f(s['t_reached'], 2)} s{why_not_reached(s)}"),
         ("final", f"gamma={s['final']['gamma']:.2e}  e_s={s['final']['e_s']:+.2e}  "
                   f"e_theta={s['final']['e_theta']:+.2e}  |e_g|={s['final']['e_g']:.3f} m"),
         ("min dist [m]", f"agent-agent {f(md['agent_agent'])}  agent-obst {f(md['agent_obstacle'])}  "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from common.verdict import why_not_reached
+
 
 def summary_table(s: dict) -> str:
     def f(x, p=3):
@@ -12,6 +14,7 @@ def summary_table(s: dict) -> str:
     rows = [
         ("run", f"{s['scenario']}  mode={s['mode']}  form={s['form']}  backend={s['backend']}  seed={s['seed']}"),
         ("reached", f"{s['reached']}  t_reached={f(s['t_reached'], 2)} s  t_end={f(s['t_end'], 2)} s"
+                    + why_not_reached(s)
                     + ("  INTERRUPTED" if s.get("interrupted") else "")
                     + (f"  FAILED: {s['failed_service']}" if s.get("failed_service") else "")),
         ("final", f"gamma={fin.get('gamma', float('nan')):.2e}  |e_g|={fin.get('e_g', float('nan')):.3f} m"),

@@ -19,7 +19,7 @@ def test_no_cbf_reaches_but_obstacle_enters_the_formation(tmp_path):
     rc, s = sim(tmp_path, "paper-s1", "--no-cbf")
     assert s["reached"]
     assert s["contacts"]["object_obstacle"] > 0  # as in the paper's Fig. 2 left
-    assert rc == 0
+    assert rc == 1  # reached, but not safe: exit 0 means reached, no violation, no contact
 
 
 @pytest.mark.parametrize("scenario", ["paper-s1", "paper-s2"])
