@@ -55,6 +55,12 @@ class CBF:
     eps_max: float = 1.0  # epsilon'(h') = eps_max * h'
     margin: float = 0.03  # sound form: keep this far inside the bounds [m]
     brake_fraction: float = 0.6  # sound form: share of alpha_i + alpha_j the barrier may count on
+    # sound form, inside the margin band or past a bound: the row asks the gap to reopen at
+    # restore_rate x depth [1/s], at most restore_speed [m/s], against an acceleration error of
+    # up to accel_error per robot [m/s^2] (noise, a late command), so an excursion decays.
+    restore_rate: float = 1.0
+    restore_speed: float = 0.2
+    accel_error: float = 0.0
     slack_weight: float = 1e3  # weight of the CBF slack in the relaxed QP
     max_obstacles: int = 0  # rows reserved for obstacles (0 = as many as the scenario has)
 
@@ -99,6 +105,14 @@ class Sheet:
     # (omega = sqrt(k/m) = 20 rad/s at the default mass, critically damped).
     sag_stiffness: float = 1.2  # [N/m]
     sag_damping: float = 0.12  # [N s/m]
+    # The sheet's footprint at the start (K points, a simple polygon holding every robot's start,
+    # inside or on it). Empty: the grasp polygon itself (common/object_model.py).
+    outline: tuple[tuple[float, float], ...] = ()
+
+    @property
+    def outline_array(self) -> np.ndarray | None:
+        """The outline as K x 2, or None for the grasp polygon."""
+        return np.array(self.outline, float) if self.outline else None
 
 
 @dataclass(frozen=True)
@@ -353,6 +367,9 @@ def parse_scenario(data: dict, source: str = "<scenario>", default_name: str = "
         "eps_max": {"lo": 0.0, "lo_open": True},
         "margin": {"lo": 0.0},
         "brake_fraction": {"lo": 0.0, "lo_open": True, "hi": 1.0},
+        "restore_rate": {"lo": 0.0, "lo_open": True},
+        "restore_speed": {"lo": 0.0, "lo_open": True},
+        "accel_error": {"lo": 0.0},
         "slack_weight": {"lo": 0.0, "lo_open": True},
         "max_obstacles": {"lo": 0},
     })
@@ -391,6 +408,7 @@ def parse_scenario(data: dict, source: str = "<scenario>", default_name: str = "
     noise.check_unknown()
 
     sheet = _sheet(source, r.sub("sheet"))
+    _check_footprint(source, start, sheet)
     se = r.sub("sensors")
     sensors = _dataclass_from(se, Sensors, {"detection_sigma": {"lo": 0.0}, "miss_rate": {"lo": 0.0, "hi": 1.0}})
     se.check_unknown()
@@ -400,6 +418,45 @@ def parse_scenario(data: dict, source: str = "<scenario>", default_name: str = "
                     P_d=P_d, s_d=s_d, theta_d=theta_d, gains=gains, cbf=cbf,
                     obstacles=tuple(obstacles), dt=dt, t_max=t_max, noise=act_noise, seed=seed,
                     sheet=sheet, sensors=sensors)
+
+
+def _check_footprint(source: str, start: np.ndarray, sheet: Sheet) -> None:
+    """The grasp polygon (robots in order) and the outline are simple polygons; the robots
+    hold the outline at points inside it or on it."""
+    from common.object_model import (
+        EDGE_TOL,
+        boundary_distance,
+        first_crossing,
+        inside,
+        polygon_area,
+    )
+
+    P = start.T
+    cross = first_crossing(P)
+    if cross is not None:
+        i, j = cross
+        n = len(P)
+        raise ConfigError(source, "robots.start", (
+            f"the robots in this order do not form a simple polygon: edge {i}-{(i + 1) % n} "
+            f"meets edge {j}-{(j + 1) % n} (list them around the sheet)"))
+    if abs(polygon_area(P)) < 1e-9:
+        raise ConfigError(source, "robots.start", "the robots, in order, enclose no area (a polygon is needed)")
+    F = sheet.outline_array
+    if F is None:
+        return
+    cross = first_crossing(F)
+    if cross is not None:
+        i, j = cross
+        raise ConfigError(source, "sheet.outline", (
+            f"not a simple polygon: edge {i}-{(i + 1) % len(F)} meets edge {j}-{(j + 1) % len(F)}"))
+    if abs(polygon_area(F)) < 1e-9:
+        raise ConfigError(source, "sheet.outline", "the outline encloses no area")
+    out = ~inside(F, P) & (boundary_distance(F, P) > EDGE_TOL)
+    if out.any():
+        i = int(np.flatnonzero(out)[0])
+        raise ConfigError(source, "sheet.outline", (
+            f"robot {i} starts at ({P[i, 0]:g}, {P[i, 1]:g}), outside the outline: the robots "
+            f"hold the sheet where they start, inside the outline or on it"))
 
 
 def _positive(r: _Reader, key: str, x: Any, k: int) -> float:
@@ -416,6 +473,11 @@ def _sheet(source: str, sh: _Reader) -> Sheet:
                 or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 2 for x in g)):
             raise sh.fail("grid", f"expected [nx, ny] integers >= 2, got {g!r}")
         kwargs["grid"] = (g[0], g[1])
+    if "outline" in sh.table:
+        pts = sh.points("outline")
+        if len(pts) < 3:
+            raise sh.fail("outline", f"expected at least 3 [x, y] points (a polygon), got {len(pts)}")
+        kwargs["outline"] = tuple((float(x), float(y)) for x, y in pts)
     bounds = {
         "taut_at": {"choices": ("d_max", "start")},
         "k_tension": {"lo": 0.0, "lo_open": True},
@@ -428,7 +490,7 @@ def _sheet(source: str, sh: _Reader) -> Sheet:
         "sag_damping": {"lo": 0.0},
     }
     for name, f in Sheet.__dataclass_fields__.items():
-        if name == "grid" or name not in sh.table:
+        if name in ("grid", "outline") or name not in sh.table:
             continue
         d = f.default
         if isinstance(d, str):

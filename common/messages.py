@@ -93,13 +93,22 @@ class Detections(Message):
 class Sheet(Message):
     nx: Annotated[int, msgspec.Meta(ge=1, le=1000)]
     ny: Annotated[int, msgspec.Meta(ge=1, le=1000)]
-    positions: Vec2List  # row-major, nx * ny particles
+    positions: Vec2List  # row-major, nx * ny particles (a mesh: nx = particles, ny = 1)
     strain_max: F  # largest entry of strains
     strains: FloatList  # one per spring, the world's spring order
+    # A meshed sheet's springs as particle index pairs; empty: the nx x ny grid's structural
+    # and shear springs (services/world/sheet.py grid_edges), which need not be sent.
+    springs: Annotated[list[tuple[Count, Count]], msgspec.Meta(max_length=MAX_ITEMS)] = []
 
     def check(self, n_robots: int | None) -> str | None:
         if len(self.positions) != self.nx * self.ny:
             return f"positions has {len(self.positions)} entries, nx*ny = {self.nx * self.ny}"
+        if self.springs:
+            k = len(self.positions)
+            if any(a >= k or b >= k for a, b in self.springs):
+                return f"springs name a particle past the {k} positions"
+            if len(self.strains) != len(self.springs):
+                return f"strains has {len(self.strains)} entries, springs {len(self.springs)}"
         return super().check(n_robots)
 
 

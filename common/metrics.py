@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import Scenario
-from services.controller.cbf_rows import virtual_fractions
+from common.object_model import outline_weights, virtual_weights
 
 VIOLATION_TOL = 1e-3  # a bound broken by more than 1 mm counts
 
@@ -46,7 +46,11 @@ class RunMetrics:
         self.sc = scenario
         n = scenario.n
         self.I, self.J = np.triu_indices(n, 1)
-        self.edges, self.nu = virtual_fractions(n, scenario.cbf.virtual_agents)
+        outline = scenario.sheet.outline_array
+        # the object's points as combinations of the robots (common/object_model.py): the
+        # virtual agents the controller guards, and the outline's corners (the robots by default)
+        self.Wv = virtual_weights(scenario.start, outline, scenario.cbf.virtual_agents).T.copy()
+        self.Wo = None if outline is None else outline_weights(scenario.start, outline).T.copy()
         self.min_dist = {k: float("inf") for k in ("agent_agent", "agent_obstacle", "virtual_obstacle",
                                                     "polygon_obstacle")}
         self.max_pair_dist = 0.0
@@ -96,13 +100,12 @@ class RunMetrics:
             self._min("agent_obstacle", dao)
             self.violations["agent_obstacle"] += ticks_with(dao < D - VIOLATION_TOL)
             contact_ao = dao < r + sc.d_r / 2
-            if len(self.edges):
-                e = self.edges
-                Pv = P[:, :, e] * (1 - self.nu) + P[:, :, (e + 1) % sc.n] * self.nu
+            if self.Wv.shape[1]:
+                Pv = P @ self.Wv  # T x 2 x V
                 dvo = np.hypot(Pv[:, 0, :, None] - Qx, Pv[:, 1, :, None] - Qy)
                 self._min("virtual_obstacle", dvo)
                 self.violations["virtual_obstacle"] += ticks_with(dvo < D - VIOLATION_TOL)
-            dpoly = polygon_distances(P, Q)  # T x M
+            dpoly = polygon_distances(P if self.Wo is None else P @ self.Wo, Q)  # T x M: the object
             self._min("polygon_obstacle", dpoly)
             contact_oo = dpoly < r
         if physics_contacts is not None:

@@ -7,7 +7,7 @@ caller decides how often to call `frame()` (display rate, not physics rate: a
 
     world/robots                    Points2D, radii d_r/2, labels = robot index
     world/formation                 the robots' polygon (closed line strip)
-    world/virtual_agents            Points2D on the polygon edges (cbf_rows.virtual_fractions)
+    world/virtual_agents            Points2D on the object's outline (object_model.virtual_weights)
     world/sheet                     LineStrips2D, one per spring, coloured by strain
     world/target                    the target polygon P_T (eq 2), scenario or `target` message
     world/obstacles/true            Points2D, true centres (world/truth), scenario radii
@@ -42,7 +42,8 @@ from common.messages import (
     Tracks,
     Truth,
 )
-from services.controller.cbf_rows import KINDS, virtual_fractions
+from common.object_model import edge_weights, virtual_weights
+from services.controller.cbf_rows import KINDS
 from services.world.sheet import grid_edges
 
 TIMELINE = "sim_time"
@@ -67,12 +68,18 @@ class Scene:
     n_virtual: int = VIRTUAL_DEFAULT
     obstacle_r: tuple[float, ...] = ()  # true radii, scenario order
     P_T: np.ndarray | None = None  # 2xN target configuration
+    virtual: np.ndarray | None = None  # V x N virtual-agent weights (default: n_virtual on the edges)
 
     @staticmethod
     def from_scenario(sc) -> Scene:
-        return Scene(d_r=sc.d_r, n_virtual=sc.cbf.virtual_agents,
-                     obstacle_r=tuple(o.radius for o in sc.obstacles),
-                     P_T=target_configuration(sc.P_d, sc.s_d, sc.theta_d))
+        W = virtual_weights(sc.start, sc.sheet.outline_array, sc.cbf.virtual_agents)
+        return Scene(d_r=sc.d_r, n_virtual=len(W), obstacle_r=tuple(o.radius for o in sc.obstacles),
+                     P_T=target_configuration(sc.P_d, sc.s_d, sc.theta_d), virtual=W)
+
+    def virtual_positions(self, P: np.ndarray) -> np.ndarray:
+        """The virtual agents x_k = P w_k (common/object_model.py); V x 2."""
+        W = self.virtual if self.virtual is not None else edge_weights(P.shape[1], self.n_virtual)
+        return (P @ W.T).T
 
 
 def strain_colors(strains: np.ndarray) -> np.ndarray:
@@ -90,13 +97,6 @@ def ellipse(center, cov2: np.ndarray, r: float, n_sigma: float = 3.0, sides: int
     a = np.linspace(0.0, 2 * np.pi, sides + 1)
     local = np.stack([axes[0] * np.cos(a), axes[1] * np.sin(a)])
     return (V @ local).T + np.asarray(center, float)
-
-
-def virtual_positions(P: np.ndarray, n_virtual: int) -> np.ndarray:
-    """Virtual agents (1 - nu) P_e + nu P_(e+1) on the edges of the robots' polygon (eq 30); V x 2."""
-    n = P.shape[1]
-    edges, nu = virtual_fractions(n, n_virtual)
-    return ((1 - nu) * P[:, edges] + nu * P[:, (edges + 1) % n]).T
 
 
 def closed(P: np.ndarray) -> np.ndarray:
@@ -186,7 +186,7 @@ class MonitorLog:
                                             labels=[str(i) for i in range(n)]))
         rec.log("world/formation", rr.LineStrips2D([closed(P)], colors=[(40, 160, 60)], radii=0.01))
         if self.scene.n_virtual > 0:
-            rec.log("world/virtual_agents", rr.Points2D(virtual_positions(P, self.scene.n_virtual),
+            rec.log("world/virtual_agents", rr.Points2D(self.scene.virtual_positions(P),
                                                         radii=0.05, colors=[(120, 200, 120)]))
 
     def _truth(self, m: Truth) -> None:
@@ -204,9 +204,12 @@ class MonitorLog:
         return found[0] if found else OBSTACLE_R_DEFAULT
 
     def _sheet(self, m: Sheet) -> None:
-        edges = self._edges.get((m.nx, m.ny))
-        if edges is None:
-            edges = self._edges[(m.nx, m.ny)] = grid_edges(m.nx, m.ny)
+        if m.springs:
+            edges = np.array(m.springs, np.intp).reshape(-1, 2)
+        else:
+            edges = self._edges.get((m.nx, m.ny))
+            if edges is None:
+                edges = self._edges[(m.nx, m.ny)] = grid_edges(m.nx, m.ny)
         X = np.array(m.positions, float)
         segs = np.stack([X[edges[:, 0]], X[edges[:, 1]]], axis=1)
         strains = np.asarray(m.strains, float)
@@ -242,7 +245,7 @@ class MonitorLog:
         if P is None and self.states:
             P = np.array([self.states[i].p for i in sorted(self.states)], float).T
         Q = [tr.p for tr in tracks.tracks] if tracks else (truth.obstacles if truth else [])
-        V = virtual_positions(P, self.scene.n_virtual) if P is not None and self.scene.n_virtual else None
+        V = self.scene.virtual_positions(P) if P is not None and self.scene.n_virtual else None
         segs, colors, labels = [], [], []
         for kind, i, j in active:
             a = b = None

@@ -17,6 +17,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
 from common.formation import target_configuration  # noqa: E402
@@ -54,10 +55,8 @@ def _closed(V: np.ndarray) -> np.ndarray:
 
 
 def _virtual(rm: RunMetrics, P: np.ndarray) -> np.ndarray:
-    e, nu = rm.edges, rm.nu
-    if not len(e):
-        return np.zeros((2, 0))
-    return P[:, e] * (1 - nu) + P[:, (e + 1) % P.shape[1]] * nu
+    """The virtual agents x = P w (2 x V)."""
+    return P @ rm.Wv
 
 
 def _view(P: np.ndarray, PT: np.ndarray, Q: np.ndarray, moving: np.ndarray, margin: float = 2.0):
@@ -80,17 +79,22 @@ def _moving(Q: np.ndarray) -> np.ndarray:
 
 
 def _sheet_at(run, t: float):
+    """The sheet's springs nearest to sim time t as segments (S x 2 x 2), or None."""
     if not run.sheets:
         return None
     m = min(run.sheets, key=lambda s: abs(s.t - t))
-    return np.array(m.positions, float).reshape(m.ny, m.nx, 2)
+    X = np.array(m.positions, float)
+    if m.springs:
+        E = np.array(m.springs, np.intp).reshape(-1, 2)
+    else:  # a grid: its rows and columns
+        idx = np.arange(m.nx * m.ny).reshape(m.ny, m.nx)
+        E = np.concatenate([np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], axis=1),
+                            np.stack([idx[:-1, :].ravel(), idx[1:, :].ravel()], axis=1)])
+    return np.stack([X[E[:, 0]], X[E[:, 1]]], axis=1)
 
 
-def _draw_sheet(ax, X, alpha=0.6) -> None:
-    for row in X:
-        ax.plot(row[:, 0], row[:, 1], color=SHEET, lw=0.5, alpha=alpha)
-    for col in X.transpose(1, 0, 2):
-        ax.plot(col[:, 0], col[:, 1], color=SHEET, lw=0.5, alpha=alpha)
+def _draw_sheet(ax, segments, alpha=0.6) -> None:
+    ax.add_collection(LineCollection(segments, colors=SHEET, linewidths=0.5, alpha=alpha))
 
 
 def _draw_target(ax, PT: np.ndarray, label: bool = True) -> None:
@@ -244,9 +248,8 @@ def fig_distances(run, a: dict, out: Path) -> Path:
         radii = np.array([o.radius for o in sc.obstacles])[: Q.shape[2]]
         dao = np.hypot(P[:, 0, :, None] - Q[:, 0, None, :], P[:, 1, :, None] - Q[:, 1, None, :])  # K x N x M
         ax1.plot(t, dao.min(axis=(1, 2)), color="C3", label="agent-obstacle centres (min)")
-        e, nu = rm.edges, rm.nu
-        if len(e):
-            Pv = P[:, :, e] * (1 - nu) + P[:, :, (e + 1) % sc.n] * nu
+        if rm.Wv.shape[1]:
+            Pv = P @ rm.Wv  # K x 2 x V
             dvo = np.hypot(Pv[:, 0, :, None] - Q[:, 0, None, :], Pv[:, 1, :, None] - Q[:, 1, None, :])
             ax1.plot(t, dvo.min(axis=(1, 2)), color="C2", lw=1, label="virtual agent-obstacle (min)")
         for D in sorted(set(np.round(rm.obstacle_D(radii), 6))):

@@ -6,8 +6,9 @@ obstacle slot, virtual-agent-obstacle rows for every virtual agent and slot.
 Unused obstacle slots become 0 u <= BIG.
 
 Every row binds a relative body X_r = P M_r^T - Q O_r^T, where M (R x N) holds
-e_i - e_j (pairs), e_i (robot-obstacle) or (1-nu) e_i + nu e_j (virtual agent on
-edge ij, eq 30); the same M maps the inputs, U_rel = U M^T (W_j = 0 for
+e_i - e_j (pairs), e_i (robot-obstacle) or the weights w of a virtual agent x = P w
+((1-nu) e_i + nu e_j on edge ij, eq 30; any affine combination on a larger outline,
+common/object_model.py); the same M maps the inputs, U_rel = U M^T (W_j = 0 for
 obstacles). So A = [c_x * M, c_y * M] over u = [U_x; U_y].
 
 Two forms (cbf.form):
@@ -17,7 +18,9 @@ Two forms (cbf.form):
   h' = sqrt(2a(D' - d)) - v_r with their exact Lie derivatives (the v_t^2/d
   term the paper drops), bounds tightened by `margin` and a = brake_fraction *
   (alpha_i + alpha_j) so braking capacity is shared with the other rows. Inside
-  the margin the row falls back to h = +-v_r (stop closing / stop separating).
+  the margin band or past the bound the row restores: it asks the gap to reopen
+  at a bounded rate (restore_rate x depth, at most restore_speed), robust to an
+  acceleration error accel_error, so an excursion decays instead of ratcheting.
 """
 
 from __future__ import annotations
@@ -27,6 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import CBF
+from common.object_model import braking_authority, edge_weights, virtual_fractions
+
+__all__ = ["BIG", "KINDS", "Obstacles", "RowBuilder", "nearest", "virtual_fractions"]
 
 BIG = 1e6  # right-hand side of an unused row
 KINDS = ("agent_agent", "agent_obstacle", "virtual_obstacle", "overstretch")
@@ -58,36 +64,25 @@ def nearest(obstacles: Obstacles, P: np.ndarray, k: int) -> Obstacles:
     return Obstacles(obstacles.p[:, keep], obstacles.v[:, keep], obstacles.r[keep], infl)
 
 
-def virtual_fractions(n: int, v: int) -> tuple[np.ndarray, np.ndarray]:
-    """Edge index and nu of each virtual agent, evenly spread over the N edges.
-
-    Edge e joins robot e and robot (e+1) mod N; with m agents on an edge they sit
-    at nu = k/(m+1), k = 1..m (the robots themselves are the endpoints).
-    """
-    per_edge = np.full(n, v // n)
-    per_edge[: v % n] += 1
-    edges, nus = [], []
-    for e, m in enumerate(per_edge):
-        for k in range(1, m + 1):
-            edges.append(e)
-            nus.append(k / (m + 1))
-    return np.array(edges, int), np.array(nus, float)
-
-
 class RowBuilder:
     """Builds (A, b, h) for the fixed row set of one scenario."""
 
-    def __init__(self, cbf: CBF, alpha: np.ndarray, d_r: float, n_obstacle_slots: int):
+    def __init__(self, cbf: CBF, alpha: np.ndarray, d_r: float, n_obstacle_slots: int,
+                 virtual: np.ndarray | None = None):
+        """virtual: V x N weights of the virtual agents, x_k = P w_k (common/object_model.py);
+        default: cbf.virtual_agents on the grasp polygon's edges (eq 30)."""
         n = len(alpha)
         self.cbf, self.n, self.m = cbf, n, n_obstacle_slots
         self.alpha = np.asarray(alpha, float)
         self.d_r = d_r
         I, J = np.triu_indices(n, 1)
         K = len(I)
-        edges, nu = virtual_fractions(n, cbf.virtual_agents)
-        V, M = len(edges), n_obstacle_slots
+        Wv = edge_weights(n, cbf.virtual_agents) if virtual is None else np.asarray(virtual, float)
+        if Wv.ndim != 2 or Wv.shape[1] != n or not np.allclose(Wv.sum(axis=1), 1.0, atol=1e-9):
+            raise ValueError(f"virtual agent weights must be V x {n} with rows summing to 1")
+        V, M = len(Wv), n_obstacle_slots
         self.n_virtual = V
-        self.edges, self.nu = edges, nu
+        self.virtual = Wv
 
         # Row blocks in order: agent_agent (K), agent_obstacle (N*M), virtual_obstacle (V*M), overstretch (K)
         sizes = [K, n * M, V * M, K]
@@ -112,9 +107,7 @@ class RowBuilder:
         labels += [("agent_obstacle", int(i), int(o)) for i, o in zip(ri.ravel(), ro.ravel(), strict=True)]
         rk, ro = np.meshgrid(np.arange(V), np.arange(M), indexing="ij")
         rows = s["virtual_obstacle"].start + np.arange(V * M)
-        e = edges[rk.ravel()]
-        Mx[rows, e] += 1.0 - nu[rk.ravel()]
-        Mx[rows, (e + 1) % n] += nu[rk.ravel()]
+        Mx[rows] = Wv[rk.ravel()]
         O[rows, ro.ravel()] = 1.0
         labels += [("virtual_obstacle", int(k), int(o)) for k, o in zip(rk.ravel(), ro.ravel(), strict=True)]
         rows = s["overstretch"].start + np.arange(K)
@@ -127,9 +120,9 @@ class RowBuilder:
         self.stretch[s["overstretch"]] = True
 
         # a of each row: alpha_i + alpha_j for pairs, alpha_i for obstacles,
-        # (1-nu) alpha_i + nu alpha_j for virtual agents (eq 38).
+        # (1-nu) alpha_i + nu alpha_j for virtual agents (eq 38; object_model.braking_authority).
         self.a_paper = np.abs(Mx) @ self.alpha
-        self.a_paper[s["virtual_obstacle"]] = Mx[s["virtual_obstacle"]] @ self.alpha
+        self.a_paper[s["virtual_obstacle"]] = braking_authority(Mx[s["virtual_obstacle"]], self.alpha)
         self.D_pair = np.where(self.stretch, cbf.d_max, np.where(self.obstacle_row, 0.0, cbf.d_min_agent))
         self.sgn = np.where(self.stretch, -1.0, 1.0)  # +1 collision rows, -1 overstretch rows
         self.eps = np.where(self.stretch, cbf.eps_max, cbf.eps)
@@ -150,6 +143,9 @@ class RowBuilder:
         self._2a_sgn_paper, self._sgn_a_paper = 2 * self.a_paper * self.sgn, self.sgn * self.a_paper
         self._half_eps = 0.5 * self.eps
         self._2a_sound = 2 * self.a_sound
+        # restoring rows: the acceleration error a row's body may see, accel_error per robot
+        # weighted like its input (2x for a pair, |w|_1 for a virtual agent)
+        self._w_err = cbf.accel_error * np.abs(Mx).sum(axis=1)
 
     def obstacle_D(self, obstacles: Obstacles) -> np.ndarray:
         """Minimum centre distance per obstacle: the scenario's D_min, never
@@ -211,15 +207,26 @@ class RowBuilder:
 
         collision   (gap = d - D - margin):  -n^T U_rel <= a v_r/sqrt(2a gap) + v_t^2/d + eps h
         overstretch (gap = D - margin - d):   n^T U_rel <= -a v_r/sqrt(2a gap) - v_t^2/d + eps h
-        with v_t^2/d the centripetal part of dv_r/dt = n^T U_rel + v_t^2/d. Inside the
-        margin (gap <= 0) the row keeps h = sgn v_r from falling (stop closing the gap);
-        h is then reported as the continuous extension -sqrt(2a|gap|) + sgn v_r.
+        with v_t^2/d the centripetal part of dv_r/dt = n^T U_rel + v_t^2/d.
+
+        Inside the margin band or past the bound (gap <= 0, depth -gap) the row restores:
+        h = sgn v_r - v_ret with v_ret = min(restore_rate * depth, restore_speed), the speed at
+        which the gap must reopen, and hdot >= -eps h + w with w the body's acceleration error
+        (accel_error per robot). So an excursion decays (at restore_rate, 1/s) instead of
+        being merely stopped, and a disturbance within w cannot deepen it. h is continuous at
+        gap = 0 (both sides give sgn v_r) and is reported as is.
         """
-        sgn, a, eps = self.sgn, self.a_sound, self.eps
-        gap = sgn * (d - D) - self.cbf.margin
+        cbf, sgn, a, eps = self.cbf, self.sgn, self.a_sound, self.eps
+        gap = sgn * (d - D) - cbf.margin
         outside = gap > 0
-        root = np.sqrt(self._2a_sound * np.abs(gap))
-        svr = sgn * v_r
-        h = svr + np.copysign(root, gap)  # +root outside, -root inside (where(): 2 calls more)
-        b = eps * svr + outside * (a * svr / np.maximum(root, 1e-12) + eps * root) + sgn * v_t2 / d
+        root = np.sqrt(self._2a_sound * np.maximum(gap, 0.0))
+        svr = sgn * v_r  # d gap / dt
+        depth = np.maximum(-gap, 0.0)
+        v_ret = np.minimum(cbf.restore_rate * depth, cbf.restore_speed)
+        # d v_ret/dt = -restore_rate * svr while v_ret is below its cap
+        k_ret = np.where(cbf.restore_rate * depth < cbf.restore_speed, cbf.restore_rate, 0.0)
+        h = np.where(outside, svr + root, svr - v_ret)
+        b_out = eps * svr + a * svr / np.maximum(root, 1e-12) + eps * root
+        b_in = (eps + k_ret) * svr - eps * v_ret - self._w_err
+        b = np.where(outside, b_out, b_in) + sgn * v_t2 / d
         return self._neg_sgn * nxy, b, h  # (c_x; c_y) = -sgn n

@@ -19,6 +19,7 @@ import numpy as np
 from common.braking import brake
 from common.config import Scenario
 from common.formation import NominalController
+from common.object_model import virtual_weights
 from services.controller.cbf_rows import KINDS, Obstacles, RowBuilder
 from services.controller.qp import make_backend
 
@@ -73,7 +74,8 @@ class Controller:
         if obstacle_slots is None:
             # one slot at least, so an obstacle that appears mid-run (tracker) is never ignored
             obstacle_slots = max(cbf.max_obstacles, len(scenario.obstacles), 1)
-        self.rows = RowBuilder(cbf, self.alpha, scenario.d_r, obstacle_slots)
+        virtual = virtual_weights(scenario.start, scenario.sheet.outline_array, cbf.virtual_agents)
+        self.rows = RowBuilder(cbf, self.alpha, scenario.d_r, obstacle_slots, virtual)
         self.backend_name = backend
         self.qp = make_backend(backend, self.rows.M, self.alpha, cbf.slack_weight)
         self.box = np.concatenate((self.alpha, self.alpha))

@@ -55,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     log = setup_logging(SERVICE)
     sc = load_or_exit(args, SERVICE)
     world = World(sc, seed=sc.seed)
+    # a grid sheet goes out as nx x ny (its springs implied); a meshed one with its springs
+    nx, ny = world.sheet.grid or (world.sheet.n_particles, 1)
+    springs = [] if world.sheet.grid else world.sheet.edges.tolist()
     n, dt = sc.n, sc.dt
     stats = StatsFile(SERVICE)
     with Bus(SERVICE, args.ns) as bus:
@@ -132,9 +135,9 @@ def main(argv: list[str] | None = None) -> int:
             pub_truth.put(truth_msg(world, tr))
             if k % sc.sheet.publish_every == 0:
                 X, strain = world.sheet_state()
-                nx, ny = sc.sheet.grid
                 pub_sheet.put(Sheet(tick=k, t=t, nx=nx, ny=ny, positions=X.tolist(),
-                                    strain_max=float(max(strain.max(), 0.0)), strains=strain.tolist()))
+                                    strain_max=float(max(strain.max(), 0.0)), strains=strain.tolist(),
+                                    springs=springs))
             if tr.contact:
                 pub_event.put(Event(tick=k, t=t, kind="contact", detail=str(tr.counts)))
             stats.write(snapshot)  # the counters up to the last step, as before this tick's wait

@@ -23,6 +23,13 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import eigsh
 
 from common.config import Sheet
+from common.object_model import (
+    EDGE_TOL,
+    boundary_distance,
+    inside,
+    mean_value_weights,
+    polygon_area,
+)
 
 
 @dataclass(frozen=True)
@@ -37,6 +44,7 @@ class SheetModel:
     L_slack: np.ndarray  # S length at the start formation (compression acts below it)
     scale: float  # L_rest / L_slack
     W_sag: np.ndarray  # K x N mean-value coordinates of the particles in the start polygon
+    grid: tuple[int, int] | None = None  # (nx, ny) of a grid sheet (row-major); None: a mesh
 
     @property
     def n_particles(self) -> int:
@@ -88,15 +96,29 @@ def grasp_points(X: np.ndarray, nx: int, ny: int, P: np.ndarray) -> np.ndarray:
 
 
 def build_sheet(start: np.ndarray, sheet: Sheet, d_max: float) -> SheetModel:
-    """Grid over the start formation's bounding box (start: 2 x N), grasped at the boundary."""
-    nx, ny = sheet.grid
+    """The sheet at the start formation (start: 2 x N): its footprint is the object's outline
+    (common/object_model.py), the grasp polygon unless sheet.outline gives a larger one.
+
+    A footprint that fills its bounding box (the paper's rectangles) is the grid of
+    sheet.grid with structural and shear springs, grasped at its nearest boundary particles;
+    any other is meshed as it is (mesh_polygon), so no particle lies outside it.
+    """
     P = start.T
-    lo, hi = P.min(axis=0), P.max(axis=0)
-    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], nx), np.linspace(lo[1], hi[1], ny))
-    X0 = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    grasp = grasp_points(X0, nx, ny, P)
-    X0[grasp] = P  # the grasped particle is the robot's grasp point
-    edges = grid_edges(nx, ny)
+    F = sheet.outline_array
+    lo, hi = (P if F is None else F).min(axis=0), (P if F is None else F).max(axis=0)
+    box = float(np.prod(hi - lo))
+    if F is None and abs(abs(polygon_area(P)) - box) <= 1e-9 * max(box, 1.0):
+        nx, ny = sheet.grid
+        gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], nx), np.linspace(lo[1], hi[1], ny))
+        X0 = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        grasp = grasp_points(X0, nx, ny, P)
+        X0[grasp] = P  # the grasped particle is the robot's grasp point
+        edges, cells, grid = grid_edges(nx, ny), grid_cells(nx, ny), (nx, ny)
+    else:
+        grid = None
+        spacing = float(np.max((hi - lo) / (np.array(sheet.grid) - 1)))
+        X0, cells, grasp = mesh_polygon(P if F is None else F, P, spacing)
+        edges = cell_edges(cells)
     L_slack = np.linalg.norm(X0[edges[:, 1]] - X0[edges[:, 0]], axis=1)
     if np.any(L_slack <= 0):
         raise ValueError("sheet has a zero-length spring (robots share a grid node?)")
@@ -108,40 +130,115 @@ def build_sheet(start: np.ndarray, sheet: Sheet, d_max: float) -> SheetModel:
         # those robots are d_max apart, so no pair's straight chain is taut before d_max (a
         # target shape may spread any two robots up to d_max). Never below 1.
         scale = max(d_max / d_near, 1.0)
-    return SheetModel(X0=X0, edges=edges, cells=grid_cells(nx, ny), grasp=grasp,
-                      L_rest=scale * L_slack, L_slack=L_slack, scale=scale, W_sag=sag_weights(X0, P))
+    return SheetModel(X0=X0, edges=edges, cells=cells, grasp=grasp,
+                      L_rest=scale * L_slack, L_slack=L_slack, scale=scale, W_sag=sag_weights(X0, P),
+                      grid=grid)
+
+
+def mesh_polygon(F: np.ndarray, G: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray,
+                                                                          np.ndarray]:
+    """Triangle mesh of the simple polygon F (K x 2) holding the grasp points G (N x 2, inside
+    F or on its boundary): (X0 (P x 2), triangles (T x 3), grasp (N) indices into X0).
+
+    Vertices: the grasp points, F's corners, points at most spacing / 2 apart along its edges,
+    and a triangular lattice of that spacing inside, kept half a spacing from the boundary
+    and the grasp points. Triangles: the Delaunay triangulation of those points, minus those
+    outside F (a concave F). A boundary segment that is not a Delaunay edge (a sharp corner,
+    a grasp point near the boundary) is split until it is, so no triangle straddles the
+    boundary and the triangles tile F exactly (checked by area). Every particle lies inside F
+    or on it by construction.
+    """
+    from scipy.spatial import Delaunay
+
+    loop = _boundary_loop(F, G, spacing / 2)  # closed, in order; grasp points on it included
+    lo, hi = F.min(axis=0), F.max(axis=0)
+    ys = np.arange(lo[1] + spacing / 2, hi[1], spacing * np.sqrt(3) / 2)
+    lattice = np.array([(x, y) for r, y in enumerate(ys)
+                        for x in np.arange(lo[0] + (r % 2) * spacing / 2, hi[0], spacing)]).reshape(-1, 2)
+    if len(lattice):
+        keep = inside(F, lattice) & (boundary_distance(F, lattice) > 0.5 * spacing)
+        keep &= _nearest(lattice, G) > 0.5 * spacing
+        lattice = lattice[keep]
+    for _ in range(40):
+        free = _nearest(loop, G) > 1e-9  # loop points that are not grasp points
+        X0 = np.concatenate([G, loop[free], lattice])
+        idx = np.empty(len(loop), np.intp)  # X0 index of each loop point
+        idx[free] = len(G) + np.arange(free.sum())
+        idx[~free] = np.argmin(np.hypot(*(loop[~free][:, None] - G[None]).transpose(2, 0, 1)), axis=1)
+        tri = Delaunay(X0)
+        T = tri.simplices
+        have = {(min(a, b), max(a, b)) for t in T for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))}
+        seg = np.stack([idx, np.roll(idx, -1)], axis=1)
+        missing = [k for k, (a, b) in enumerate(seg) if (min(a, b), max(a, b)) not in have]
+        if not missing:
+            break
+        mids = (loop[missing] + np.roll(loop, -1, axis=0)[missing]) / 2
+        loop = np.insert(loop, np.array(missing) + 1, mids, axis=0)
+    else:
+        raise ValueError(f"sheet mesh: the footprint's edges would not become mesh edges (its sharpest "
+                         f"corner is {np.degrees(_sharpest_corner(F)):.1f} deg; corners under ~15 deg "
+                         "need a finer sheet.grid)")
+    c = X0[T].mean(axis=1)
+    e1, e2 = X0[T[:, 1]] - X0[T[:, 0]], X0[T[:, 2]] - X0[T[:, 0]]
+    a2 = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    T = T[inside(F, c) & (np.abs(a2) > 1e-12 * spacing**2)]
+    used = np.unique(T)
+    if len(used) != len(X0):
+        raise ValueError(f"sheet mesh left {len(X0) - len(used)} points out of its triangles")
+    covered = 0.5 * float(np.abs(a2[inside(F, c) & (np.abs(a2) > 1e-12 * spacing**2)]).sum())
+    if abs(covered - abs(polygon_area(F))) > 1e-9 * max(abs(polygon_area(F)), 1.0):
+        raise ValueError(f"sheet mesh covers {covered:.6g} m^2 of a {abs(polygon_area(F)):.6g} m^2 outline")
+    return X0, T.astype(np.intp), np.arange(len(G), dtype=np.intp)
+
+
+def _sharpest_corner(F: np.ndarray) -> float:
+    """The smallest interior angle of the polygon F (K x 2) [rad]."""
+    u, w = np.roll(F, 1, axis=0) - F, np.roll(F, -1, axis=0) - F
+    ang = np.arccos(np.clip((u * w).sum(1) / (np.hypot(*u.T) * np.hypot(*w.T)), -1.0, 1.0))
+    return float(ang.min())
+
+
+def _nearest(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """Distance from each point of X (K x 2) to the nearest point of Y (M x 2)."""
+    return np.hypot(*(X[:, None] - Y[None]).transpose(2, 0, 1)).min(axis=1)
+
+
+def _boundary_loop(F: np.ndarray, G: np.ndarray, step: float) -> np.ndarray:
+    """F's boundary as a closed loop of points at most `step` apart (L x 2), in order: its
+    corners, even subdivisions of its edges, and the grasp points that lie on it (each in
+    place of the subdivision points too close to it)."""
+    pts = []
+    for k in range(len(F)):
+        a, b = F[k], F[(k + 1) % len(F)]
+        L = float(np.hypot(*(b - a)))
+        m = max(1, int(np.ceil(L / step - 1e-9)))
+        ts = np.linspace(0.0, 1.0, m + 1)[:-1]
+        on = G[boundary_distance(np.stack([a, b]), G) <= EDGE_TOL]  # grasp points on this edge
+        if len(on):
+            t_on = np.clip(((on - a) @ (b - a)) / (L * L), 0.0, 1.0)
+            far = np.abs(ts[:, None] - t_on[None]).min(axis=1) * L > 0.4 * step
+            far[0] = np.abs(t_on).min() * L > 1e-9  # the corner stays unless a robot holds it
+            ts = ts[far]
+            ts = np.sort(np.concatenate([ts, t_on[t_on < 1.0 - 1e-12]]))  # one at b: next edge's
+        pts.extend(a + (b - a) * t for t in ts)
+    return np.array(pts).reshape(-1, 2)
+
+
+def cell_edges(cells: np.ndarray) -> np.ndarray:
+    """The springs of a triangle mesh: every side of every triangle, once (S x 2, a < b)."""
+    E = np.concatenate([cells[:, [0, 1]], cells[:, [1, 2]], cells[:, [2, 0]]])
+    return np.unique(np.sort(E, axis=1), axis=0).astype(np.intp)
 
 
 def sag_weights(X0: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """Mean-value coordinates (Floater 2003) of each particle (X0: K x 2) w.r.t. the robot
-    polygon (P: N x 2) at the start: K x N, rows sum to 1; reproduce X0 exactly.
+    """Weights of each particle (X0: K x 2) in the robot polygon (P: N x 2) at the start:
+    K x N, rows sum to 1, X0 = W P (mean-value coordinates, common/object_model.py).
 
     The sheet's top view sags toward the grasp polygon: each particle is pulled toward the
-    same combination of the robots' current positions (see `sag_forces`).
+    same combination of the robots' current positions (see `sag_forces`), the combination
+    the controller guards its virtual agents at.
     """
-    K, N = len(X0), len(P)
-    W = np.zeros((K, N))
-    for k, x in enumerate(X0):
-        d = P - x
-        r = np.hypot(d[:, 0], d[:, 1])
-        if r.min() < 1e-9:  # on a vertex
-            W[k, int(np.argmin(r))] = 1.0
-            continue
-        nxt = np.roll(np.arange(N), -1)
-        cross = d[:, 0] * d[nxt, 1] - d[:, 1] * d[nxt, 0]
-        dot = (d * d[nxt]).sum(axis=1)
-        alpha = np.arctan2(cross, dot)  # signed angle at x from vertex i to i+1
-        on_edge = np.flatnonzero((np.abs(cross) < 1e-12 * r * r[nxt]) & (dot < 0))
-        if len(on_edge):  # on edge i -> i+1: linear interpolation
-            i = int(on_edge[0])
-            j = int(nxt[i])
-            nu = r[i] / (r[i] + r[j])
-            W[k, i], W[k, j] = 1.0 - nu, nu
-            continue
-        t = np.tan(alpha / 2)
-        w = (np.roll(t, 1) + t) / r
-        W[k] = w / w.sum()
-    return W
+    return mean_value_weights(X0, P)
 
 
 class SheetForces:

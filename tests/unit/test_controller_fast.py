@@ -6,6 +6,8 @@
   on its own from its label, over ticks whose obstacle count goes up and down.
 """
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -93,11 +95,10 @@ def reference_rows(rb: RowBuilder, P, Pdot, ob: Obstacles):
                 continue
             if kind == "agent_obstacle":
                 x, xd, a = P[:, i], Pdot[:, i], alpha[i]
-            else:  # virtual agent i on edge e, eq 30
-                e, nu = rb.edges[i], rb.nu[i]
-                f = (e + 1) % rb.n
-                x, xd = (1 - nu) * P[:, e] + nu * P[:, f], (1 - nu) * Pdot[:, e] + nu * Pdot[:, f]
-                a = (1 - nu) * alpha[e] + nu * alpha[f]
+            else:  # virtual agent i: x = P w (on edge e, w = (1 - nu) e_e + nu e_(e+1), eq 30)
+                w = rb.virtual[i]
+                x, xd = P @ w, Pdot @ w
+                a = w @ alpha if (w >= 0).all() else alpha[w != 0].min()
             x, xd, D = x - ob.p[:, j], xd - ob.v[:, j], D_obs[j]
         sgn, eps = (-1.0, cbf.eps_max) if kind == "overstretch" else (1.0, cbf.eps)
         d = max(np.hypot(*x), 1e-9)
@@ -110,18 +111,29 @@ def reference_rows(rb: RowBuilder, P, Pdot, ob: Obstacles):
             a = a * cbf.brake_fraction
             v_t2 = max(xd @ xd - v_r**2, 0.0)
             gap = sgn * (d - D) - cbf.margin
-            root = np.sqrt(2 * a * abs(gap))
-            h = sgn * v_r + (root if gap > 0 else -root)
-            b = eps * sgn * v_r + sgn * v_t2 / d + (a * sgn * v_r / max(root, 1e-12) + eps * root if gap > 0 else 0.0)
+            if gap > 0:  # h = sqrt(2 a gap) + sgn v_r
+                root = np.sqrt(2 * a * gap)
+                h = sgn * v_r + root
+                b = eps * sgn * v_r + sgn * v_t2 / d + a * sgn * v_r / root + eps * root
+            else:  # restoring: h = sgn v_r - min(k depth, v_cap), hdot >= -eps h + w
+                k, cap = cbf.restore_rate, cbf.restore_speed
+                v_ret = min(k * -gap, cap)
+                h = sgn * v_r - v_ret
+                dv_ret = -k * sgn * v_r if k * -gap < cap else 0.0
+                w = cbf.accel_error * (1.0 if kind == "agent_obstacle" else
+                                       2.0 if kind != "virtual_obstacle" else np.abs(rb.virtual[i]).sum())
+                # hdot = sgn (n^T U + v_t^2/d) - dv_ret >= -eps h + w
+                b = sgn * v_t2 / d - dv_ret + eps * h - w
             c = -sgn * n
         rows.append((c[0], c[1], min(max(b, -BIG), BIG), h))
     return np.array(rows).T
 
 
 @pytest.mark.parametrize("form", ["sound", "paper"])
-@pytest.mark.parametrize("scenario", ["paper-s1", "paper-s2"])
-def test_build_matches_each_row_on_its_own_as_obstacles_come_and_go(scenario, form):
+@pytest.mark.parametrize("scenario,accel_error", [("paper-s1", 0.0), ("paper-s2", 0.0), ("paper-s2", 0.3)])
+def test_build_matches_each_row_on_its_own_as_obstacles_come_and_go(scenario, accel_error, form):
     sc = load_scenario(scenario)
+    sc = sc.replace(cbf=replace(sc.cbf, accel_error=accel_error))
     ctrl = Controller(sc, backend="daqp", form=form, obstacle_slots=3)
     rb, n = ctrl.rows, sc.n
     rng = np.random.default_rng(11)

@@ -17,7 +17,6 @@ from tools.monitor_log import (
     ellipse,
     rrd_contents,
     strain_colors,
-    virtual_positions,
 )
 
 SQUARE = [[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]
@@ -132,7 +131,7 @@ def test_frame_logs_every_stream_at_its_sim_time(logged):
     Q = np.array([[4.1, 0.0], [0.0, 5.0]])  # rows bind the tracks the controller saw
     np.testing.assert_allclose(active[0], [P[0], P[1]])
     np.testing.assert_allclose(active[1], [P[2], Q[0]])
-    np.testing.assert_allclose(active[2], [virtual_positions(P.T, 8)[1], Q[1]], atol=1e-6)
+    np.testing.assert_allclose(active[2], [SCENE.virtual_positions(P.T)[1], Q[1]], atol=1e-6)
 
     assert rows(out["/plots/errors"], "Scalars:scalars")[-1] == pytest.approx([1.5, -0.25, 0.125, 5.0])
     assert rows(out["/plots/timing"], "Scalars:scalars")[-1] == pytest.approx([0.5, 0.9])
