@@ -68,9 +68,10 @@ class RowBuilder:
     """Builds (A, b, h) for the fixed row set of one scenario."""
 
     def __init__(self, cbf: CBF, alpha: np.ndarray, d_r: float, n_obstacle_slots: int,
-                 virtual: np.ndarray | None = None):
+                 virtual: np.ndarray | None = None, dt: float | None = None):
         """virtual: V x N weights of the virtual agents, x_k = P w_k (common/object_model.py);
-        default: cbf.virtual_agents on the grasp polygon's edges (eq 30)."""
+        default: cbf.virtual_agents on the grasp polygon's edges (eq 30). dt: the control
+        period, which caps the sound rows' gain on an opening gap (see _sound_rows)."""
         n = len(alpha)
         self.cbf, self.n, self.m = cbf, n, n_obstacle_slots
         self.alpha = np.asarray(alpha, float)
@@ -146,6 +147,8 @@ class RowBuilder:
         # restoring rows: the acceleration error a row's body may see, accel_error per robot
         # weighted like its input (2x for a pair, |w|_1 for a virtual agent)
         self._w_err = cbf.accel_error * np.abs(Mx).sum(axis=1)
+        # the opening side's velocity gain a/sqrt(2a gap), at most 1/dt - eps (see _sound_rows)
+        self._gain_cap = None if dt is None else np.maximum(1.0 / dt - self.eps, 0.0)
 
     def obstacle_D(self, obstacles: Obstacles) -> np.ndarray:
         """Minimum centre distance per obstacle: the scenario's D_min, never
@@ -172,9 +175,36 @@ class RowBuilder:
         unused = None if m == self.m else self._unused[m]
         return Z @ self._W, D, unused
 
-    def build(self, P: np.ndarray, Pdot: np.ndarray, obstacles: Obstacles):
-        """(A (R x 2N), b (R,), h (R,), d (R,), (c_x, c_y)) for the current state."""
+    def build(self, P: np.ndarray, Pdot: np.ndarray, obstacles: Obstacles,
+              pinned: np.ndarray | None = None, uncertainty: np.ndarray | None = None):
+        """(A (R x 2N), b (R,), h (R,), d (R,), (c_x, c_y)) for the current state.
+
+        pinned (N bools): robots whose input is known, not chosen (an uncontrolled robot
+        braking on its own; the QP fixes it through its bounds): each row's braking authority a
+        counts only the robots that are not pinned, and a row with none of them is dropped
+        (0 u <= BIG: nothing can act on it). uncertainty (N, m): how far each robot may be from
+        its given position; a row's bound widens by its robots' share (|M| r: a pair's both).
+        """
+        if pinned is not None and not np.any(pinned):
+            pinned = None
+        if pinned is None and uncertainty is None:
+            return self._build(P, Pdot, obstacles, None)
+        free = np.ones(self.n) if pinned is None else (~np.asarray(pinned, bool)).astype(float)
+        a_paper = np.abs(self.M) @ (self.alpha * free)
+        v = self.slices["virtual_obstacle"]
+        a_paper[v] = braking_authority(self.M[v] * free[None], self.alpha)
+        widen = None if uncertainty is None else np.abs(self.M) @ np.asarray(uncertainty, float)
+        A, b, h, d, (c_x, c_y) = self._build(P, Pdot, obstacles, (a_paper, widen))
+        dead = a_paper <= 0.0  # every robot of the row is pinned
+        if dead.any():
+            A[dead], b[dead], h[dead], c_x[dead], c_y[dead] = 0.0, BIG, np.inf, 0.0, 0.0
+        return A, b, h, d, (c_x, c_y)
+
+    def _build(self, P, Pdot, obstacles: Obstacles, override):
+        """build() with override = None (the scenario's rows) or (a_paper (R,), widen (R,) | None)."""
         XXdot, D, unused = self.relative(P, Pdot, obstacles)
+        if override is not None and override[1] is not None:
+            D = D + self.sgn * override[1]  # collision bounds grow, overstretch bounds shrink
         X, Xdot = XXdot[:2], XXdot[2:]
         # Both axes (and X with Xdot) in one call where the formula allows: a numpy call costs
         # ~0.3-0.5 us at this size, whatever it computes (build at paper-s2: 33.7 -> 28.3 us).
@@ -183,11 +213,13 @@ class RowBuilder:
         nxy = X / d  # unit vectors (n_x; n_y)
         nv = nxy * Xdot
         v_r = nv[0] + nv[1]  # radial relative speed, > 0 separating
+        a_paper = None if override is None else override[0]
         if self.cbf.form == "paper":
-            c, b, h = self._paper_rows(d, nxy, v_r, D)
+            c, b, h = self._paper_rows(d, nxy, v_r, D, a_paper)
         else:
             v_t2 = np.maximum(sq[2] + sq[3] - v_r * v_r, 0.0)
-            c, b, h = self._sound_rows(d, nxy, v_r, v_t2, D)
+            c, b, h = self._sound_rows(d, nxy, v_r, v_t2, D,
+                                       None if a_paper is None else a_paper * self.cbf.brake_fraction)
         np.minimum(b, BIG, out=b)
         np.maximum(b, -BIG, out=b)
         if unused is not None:
@@ -195,14 +227,16 @@ class RowBuilder:
         np.multiply(c.T[:, :, None], self._M3, out=self._A3)  # A = [c_x * M, c_y * M]
         return self._A, b, h, d, (c[0], c[1])
 
-    def _paper_rows(self, d, nxy, v_r, D):
+    def _paper_rows(self, d, nxy, v_r, D, a=None):
         """Rows (29) and (34) as printed (eqs 36-39); sgn = +1 collision, -1 overstretch."""
         Pv = d * v_r  # P_ij^T Pdot_ij
-        h = self._2a_sgn_paper * (d - D) - v_r * v_r  # eqs 27, 33: 2 a sgn (d - D) - v_r^2
-        b = self._sgn_a_paper * Pv + self._half_eps * d * h  # eqs 37-39: sgn a Pv + 0.5 d eps h
+        two_a_sgn, sgn_a = ((self._2a_sgn_paper, self._sgn_a_paper) if a is None
+                            else (2 * a * self.sgn, self.sgn * a))
+        h = two_a_sgn * (d - D) - v_r * v_r  # eqs 27, 33: 2 a sgn (d - D) - v_r^2
+        b = sgn_a * Pv + self._half_eps * d * h  # eqs 37-39: sgn a Pv + 0.5 d eps h
         return Pv * nxy, b, h  # eq 36: (c_x; c_y) = P^T Pdot P^T/||P||
 
-    def _sound_rows(self, d, nxy, v_r, v_t2, D):
+    def _sound_rows(self, d, nxy, v_r, v_t2, D, a=None):
         """Exact-derivative rows of h = sqrt(2a gap) + sgn v_r, with a safety margin.
 
         collision   (gap = d - D - margin):  -n^T U_rel <= a v_r/sqrt(2a gap) + v_t^2/d + eps h
@@ -215,18 +249,32 @@ class RowBuilder:
         (accel_error per robot). So an excursion decays (at restore_rate, 1/s) instead of
         being merely stopped, and a disturbance within w cannot deepen it. h is continuous at
         gap = 0 (both sides give sgn v_r) and is reported as is.
+
+        Discrete time: near its bound the row's velocity gain eps + a/sqrt(2a gap) grows
+        without bound, so each period's correction overshoots and the input chatters tick to
+        tick (measured: paper-s1 at 3.6 s, robot 2's input 0.12 -> -0.30 -> 1.21 -> -5.0 ->
+        1.90 m/s^2). With dt given, that gain is capped at 1/dt: a closing gap is then stopped
+        within one period, an opening one may be closed at most that fast, and the loop on
+        v_r no longer flips sign. Cost: within a*dt^2/2 of the margin's edge (0.3 mm at
+        a = 6, dt = 10 ms) a closing pair may pass it by up to that much, inside the margin
+        band, where the restoring row takes over. The same bits wherever the cap does not bind.
         """
-        cbf, sgn, a, eps = self.cbf, self.sgn, self.a_sound, self.eps
+        cbf, sgn, eps = self.cbf, self.sgn, self.eps
+        a, two_a = (self.a_sound, self._2a_sound) if a is None else (a, 2 * a)
         gap = sgn * (d - D) - cbf.margin
         outside = gap > 0
-        root = np.sqrt(self._2a_sound * np.maximum(gap, 0.0))
+        root = np.sqrt(two_a * np.maximum(gap, 0.0))
         svr = sgn * v_r  # d gap / dt
         depth = np.maximum(-gap, 0.0)
         v_ret = np.minimum(cbf.restore_rate * depth, cbf.restore_speed)
         # d v_ret/dt = -restore_rate * svr while v_ret is below its cap
         k_ret = np.where(cbf.restore_rate * depth < cbf.restore_speed, cbf.restore_rate, 0.0)
         h = np.where(outside, svr + root, svr - v_ret)
-        b_out = eps * svr + a * svr / np.maximum(root, 1e-12) + eps * root
+        term = a * svr / np.maximum(root, 1e-12)
+        if self._gain_cap is not None:
+            gain = np.minimum(a / np.maximum(root, 1e-12), self._gain_cap)
+            term = np.where(gain < self._gain_cap, term, self._gain_cap * svr)
+        b_out = eps * svr + (term + eps * root)  # (the old rows' bits where the cap does not bind)
         b_in = (eps + k_ret) * svr - eps * v_ret - self._w_err
         b = np.where(outside, b_out, b_in) + sgn * v_t2 / d
         return self._neg_sgn * nxy, b, h  # (c_x; c_y) = -sgn n
