@@ -31,6 +31,10 @@ def random_scenario(n: int, seed: int, t_max: float) -> dict:
     grid = np.array([(k % cols, k // cols) for k in range(n)], float) * 1.8
     start = grid + rng.uniform(-0.2, 0.2, grid.shape)
     target = grid + rng.uniform(-0.3, 0.3, grid.shape)
+    # robots listed around the centroid: their polygon (the sheet's edges) must be simple
+    c = start.mean(axis=0)
+    order = np.argsort(np.arctan2(start[:, 1] - c[1], start[:, 0] - c[0]))
+    start, target = start[order], target[order]
     g0, g1 = start.mean(axis=0), np.array([12.0, 12.0])
     m = int(rng.integers(2, 4))
     obstacles = [{"center": list(g0 + (g1 - g0) * f + rng.normal(0, 1.0, 2) + [0.0, 3.0]), "radius": 0.6}

@@ -56,6 +56,13 @@ def without_wall_clock(x):
     return x
 
 
+def differing(a, b, path=""):
+    """The leaf paths where two summaries differ (what a failed determinism check prints)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [p for k in sorted(set(a) | set(b)) for p in differing(a.get(k), b.get(k), f"{path}.{k}")]
+    return [] if a == b else [f"{path}: {a!r} != {b!r}"]
+
+
 def test_same_faulty_run_twice_same_seed_identical_summaries(tmp_path):
     sc = scenario_variant(tmp_path, "paper-s1", t_max=2.5)
     faults = tmp_path / "faults.toml"
@@ -66,7 +73,8 @@ def test_same_faulty_run_twice_same_seed_identical_summaries(tmp_path):
     assert a["faults"]["dropped"] > 0 and a["faults"]["delayed"] > 0
     assert set(a["faults"]["per_key"]) >= {"robot/0/state", "robot/3/cmd", "obstacles/tracks"}
     assert a["t_end"] == pytest.approx(2.5) and a["stack"]["deadline_misses"] == 0
-    assert without_wall_clock(a) == without_wall_clock(b)
+    diff = differing(without_wall_clock(a), without_wall_clock(b))
+    assert not diff, "\n".join(diff[:20])
     assert a["faults"]["per_key"] != c["faults"]["per_key"]  # the seed decides the faults
     assert not any(a["contacts"].values())
 

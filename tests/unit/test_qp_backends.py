@@ -1,4 +1,10 @@
-"""The two QP backends solve the same rows to the same answer (1e-5)."""
+"""The two QP backends solve the same rows to the same answer.
+
+On the same state CVXPY/Clarabel and DAQP agree to <= 1e-8 m/s^2 on every tick the
+hard QP solves (measured max 4.6e-9 over six scenes, docs/reproduction.md "Backend
+agreement"); the slack re-solve, a worse-conditioned problem, to ~1e-7. Closed-loop
+runs are another matter: the loop amplifies these differences (see the docs).
+"""
 
 import numpy as np
 import pytest
@@ -6,7 +12,11 @@ import pytest
 from common.config import load_scenario
 from services.controller.cbf_rows import Obstacles
 from services.controller.core import Controller
+from tools.backend_agreement import lockstep
 from tools.sim import run_sim, true_obstacles
+
+HARD_TOL = 1e-8  # same state, hard QP solved by both (docs/reproduction.md)
+SLACK_TOL = 1e-6  # same state, slack re-solve on both (measured <= 1.6e-7 on random states)
 
 
 @pytest.mark.parametrize("form", ("sound", "paper"))
@@ -24,7 +34,9 @@ def test_backends_agree_on_random_states(form):
         obs = Obstacles(g[:, None] + rng.normal(0, 2.0, (2, 3)), rng.normal(0, 0.5, (2, 3)), np.full(3, 0.6))
         Ua, da = a.filter(P, Pdot, U_f, obs)
         Ub, db = b.filter(P, Pdot, U_f, obs)
-        assert np.max(np.abs(Ua - Ub)) < 1e-5, (da.fallback, db.fallback)
+        assert da.fallback == db.fallback
+        tol = SLACK_TOL if da.fallback else HARD_TOL
+        assert np.max(np.abs(Ua - Ub)) < tol, (da.fallback, db.fallback)
         n_active += bool(db.active)
     assert n_active > 50  # the sample exercises active constraints, not just the box
 
@@ -36,7 +48,28 @@ def test_backends_agree_on_every_tick_of_paper_s1():
     cvx = Controller(sc, backend="cvxpy")
     worst = 0.0
     for k in range(len(tr["t"])):
-        U, _ = cvx.filter(tr["P"][k], tr["Pdot"][k], tr["U_f"][k], true_obstacles(sc, tr["t"][k]))
-        worst = max(worst, float(np.max(np.abs(U - tr["U"][k]))))
-    assert worst < 1e-5
+        U, d = cvx.filter(tr["P"][k], tr["Pdot"][k], tr["U_f"][k], true_obstacles(sc, tr["t"][k]))
+        tol = SLACK_TOL if (d.fallback or tr["fallback"][k]) else HARD_TOL
+        err = float(np.max(np.abs(U - tr["U"][k])))
+        assert err < tol, (k, err, d.fallback)
+        worst = max(worst, err)
     assert int(np.sum(tr["n_active"] > 0)) > 100  # the CBFs were really at work
+
+
+def test_daqp_matches_cvxpy_on_the_states_of_a_turning_pentagon():
+    """turn-scale (an irregular pentagon growing by 1.4 and turning 135 degrees): the cvxpy
+    run's first 3 s of states through a fresh DAQP controller, tick by tick.
+
+    At Clarabel's former duality-gap tolerance (1e-10) tick 47, with an overstretch row
+    active at a multiplier ~1e-4, differed by 4.5e-6 m/s^2 and the typical tick (p90) by
+    1.3e-9; at 1e-12 they are 2.1e-9 and 1.3e-11. Both bounds below catch a regression."""
+    sc = load_scenario("turn-scale").replace(t_max=3.0)
+    tr = run_sim(sc, backend="cvxpy").trajectory
+    ls = lockstep(sc, tr, "daqp")
+    hard = (tr["fallback"] == 0) & ~ls["fallback"]
+    du = np.max(np.abs(tr["U"] - ls["U"]), axis=(1, 2))
+    assert int(np.count_nonzero(hard & (tr["n_active"] > 0))) > 200  # the rows are at work, not the box
+    worst = int(np.argmax(np.where(hard, du, 0.0)))
+    assert du[worst] < HARD_TOL, (worst, du[worst])
+    assert np.percentile(du[hard], 90) < 1e-10
+    assert np.all(ls["infeasible"] == (tr["infeasible"] > 0))  # the same ticks need the slack re-solve

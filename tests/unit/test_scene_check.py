@@ -137,3 +137,21 @@ def test_paper_scenarios_pass(name):
     assert start_problems(sc) == [] and target_problems(sc) == []
     assert check_scene(sc) == []  # no warning either
     assert Books(sc, 1.0).outcome()["target_feasible"] is True
+
+
+def test_an_allowed_unsafe_start_is_brought_back_by_the_restoring_rows(tmp_path):
+    """Robots 0 and 1 start 1.0 m apart against D_min 1.35: the sound rows reopen the gap at
+    restore_speed (0.2 m/s) and hold it; by 3 s no pair is inside D_min, and it never closes."""
+    import numpy as np
+
+    src = scenario_file(tmp_path, UNSAFE_STARTS[0][1][0], ("t_max = 45.0", "t_max = 5.0"))
+    out = tmp_path / "run"
+    main(["sim", str(src), "--allow-unsafe-start", "--backend", "daqp", "--out", str(out), "--quiet"])
+    tr = np.load(out / "trajectory.npz")
+    P, t = tr["P"], tr["t"]
+    d01 = np.hypot(*(P[:, :, 0] - P[:, :, 1]).T)
+    assert d01[0] == pytest.approx(1.0)
+    assert np.all(np.diff(d01[t < 1.5]) > -1e-9)  # it only opens until it is back
+    I, J = np.triu_indices(P.shape[2], 1)
+    later = np.hypot(*(P[t >= 3.0][:, :, I] - P[t >= 3.0][:, :, J]).transpose(1, 0, 2))
+    assert later.min() >= 1.35 - 1e-3
