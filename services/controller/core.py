@@ -75,7 +75,7 @@ class Controller:
             # one slot at least, so an obstacle that appears mid-run (tracker) is never ignored
             obstacle_slots = max(cbf.max_obstacles, len(scenario.obstacles), 1)
         virtual = virtual_weights(scenario.start, scenario.sheet.outline_array, cbf.virtual_agents)
-        self.rows = RowBuilder(cbf, self.alpha, scenario.d_r, obstacle_slots, virtual)
+        self.rows = RowBuilder(cbf, self.alpha, scenario.d_r, obstacle_slots, virtual, scenario.dt)
         self.backend_name = backend
         self.qp = make_backend(backend, self.rows.M, self.alpha, cbf.slack_weight)
         self.box = np.concatenate((self.alpha, self.alpha))
@@ -84,6 +84,21 @@ class Controller:
         self._kinds_present = [k for k, _ in present]
         self._kind_starts = np.array([st for _, st in present], dtype=np.intp)
         self.stats = {"ticks": 0, "infeasible": 0, "fallbacks": 0, "brakes": 0}
+        self._pinned = False  # the QP's bounds pin an uncontrolled robot's input
+
+    def _pin_bounds(self, pinned: np.ndarray | None, U_pin: np.ndarray | None) -> None:
+        """The QP's variable bounds: the box, with each pinned robot's input fixed at U_pin."""
+        if pinned is None:
+            if self._pinned:
+                self.qp.set_bounds(None, None)
+                self._pinned = False
+            return
+        lo, hi = self._neg_box.copy(), self.box.copy()
+        idx = np.flatnonzero(pinned)
+        for axis in (0, 1):
+            lo[axis * self.n + idx] = hi[axis * self.n + idx] = U_pin[axis, idx]
+        self.qp.set_bounds(lo, hi)
+        self._pinned = True
 
     @property
     def form(self) -> str:
@@ -96,19 +111,37 @@ class Controller:
         self.nominal.set_target(P_d, s_d, theta_d)
 
     def step(self, P: np.ndarray, Pdot: np.ndarray, obstacles: Obstacles | None = None,
-             t: float = 0.0) -> tuple[np.ndarray, Diagnostics]:
-        """One control tick: U_f from the formation errors, then the safety filter."""
+             t: float = 0.0, uncontrolled: np.ndarray | None = None,
+             uncertainty: np.ndarray | None = None) -> tuple[np.ndarray, Diagnostics]:
+        """One control tick: U_f from the formation errors, then the safety filter.
+
+        uncontrolled (N bools): robots whose commands are not being applied (no driver, a
+        frozen one, a broken command path); the filter plans around them (see filter).
+        uncertainty (N, m): how far each robot may be from its given (predicted) state.
+        """
         t0 = time.perf_counter()
         U_f, err = self.nominal(P, Pdot)
-        U, diag = self.filter(P, Pdot, U_f, obstacles)
+        U, diag = self.filter(P, Pdot, U_f, obstacles, uncontrolled, uncertainty)
         diag.gamma, diag.e_s, diag.e_theta, diag.e_g = err.gamma, err.e_s, err.e_theta, err.e_g
         diag.tick_ms = (time.perf_counter() - t0) * 1e3
         return U, diag
 
     def filter(self, P: np.ndarray, Pdot: np.ndarray, U_f: np.ndarray,
-               obstacles: Obstacles | None = None) -> tuple[np.ndarray, Diagnostics]:
-        """The CBF-QP (35) around any nominal input U_f (2xN); always finite, inside the box."""
+               obstacles: Obstacles | None = None, uncontrolled: np.ndarray | None = None,
+               uncertainty: np.ndarray | None = None) -> tuple[np.ndarray, Diagnostics]:
+        """The CBF-QP (35) around any nominal input U_f (2xN); always finite, inside the box.
+
+        An uncontrolled robot does what its own watchdog does, brake at its limit (brake()):
+        its input is that, not a decision variable, and every row with it puts the whole
+        avoidance on the robots that are controlled (their share of the braking authority
+        only). Its column of the returned U is that braking, what it will do.
+        """
         t0 = time.perf_counter()
+        pinned = None
+        if uncontrolled is not None and np.any(uncontrolled):
+            pinned = np.asarray(uncontrolled, bool)
+            U_pin = brake(Pdot, self.alpha, self.dt) if np.isfinite(Pdot).all() else np.zeros_like(Pdot)
+            U_f = np.where(pinned[None, :], U_pin, U_f)
         obstacles = obstacles if obstacles is not None else Obstacles.empty()
         self.stats["ticks"] += 1
         u_f = np.ascontiguousarray(U_f).ravel()  # [U_x; U_y]
@@ -120,9 +153,13 @@ class Controller:
         elif not self.cbf.enabled:
             u = np.minimum(np.maximum(u_f, self._neg_box), self.box)  # the box alone: the clipped U_f
         else:
-            A, b, h, _, (c_x, c_y) = self.rows.build(P, Pdot, obstacles)
+            if pinned is None and uncertainty is None:
+                A, b, h, _, (c_x, c_y) = self.rows.build(P, Pdot, obstacles)
+            else:
+                A, b, h, _, (c_x, c_y) = self.rows.build(P, Pdot, obstacles, pinned, uncertainty)
             mins = np.minimum.reduceat(h, self._kind_starts).tolist()
             min_h.update(zip(self._kinds_present, mins, strict=True))
+            self._pin_bounds(pinned, U_pin if pinned is not None else None)
             res = self.qp.solve(u_f, A, b, c_x, c_y)
             solve_ms = res.solve_ms
             u = res.u if res.ok else None
@@ -146,6 +183,8 @@ class Controller:
         else:
             u = np.minimum(np.maximum(u, self._neg_box), self.box)  # tolerances never leave the box
             U = u.reshape(2, self.n)
+            if pinned is not None:
+                U = np.where(pinned[None, :], U_pin, U)
         if fallback:
             self.stats["fallbacks"] += 1
         if fallback == "brake":

@@ -8,7 +8,9 @@ Two backends solve the same rows:
   Solved by Clarabel.
 - `DaqpQP`: the dense matrices handed straight to DAQP's active-set solver.
 
-Variables are ordered u = [U_x (N); U_y (N)]. Each backend also has a relaxed
+Variables are ordered u = [U_x (N); U_y (N)]. Their bounds are the box |u| <= alpha
+unless `set_bounds` narrows them (a robot whose input is known, not chosen, is pinned
+there: lo = hi = its input). Each backend also has a relaxed
 problem with a nonnegative slack on every CBF row (box rows stay hard):
 min ||u - u_f||^2 + w (||s||^2 + 1^T s)  s.t.  A u <= b + s.
 """
@@ -46,7 +48,11 @@ class CvxpyQP:
         self.ufx, self.ufy = cp.Parameter(N), cp.Parameter(N)
         self.cx, self.cy, self.b = cp.Parameter(R), cp.Parameter(R), cp.Parameter(R)
         lhs = cp.multiply(self.cx, Msp @ self.ux) + cp.multiply(self.cy, Msp @ self.uy)
-        box = [self.ux <= alpha, self.ux >= -alpha, self.uy <= alpha, self.uy >= -alpha]
+        self.alpha = np.asarray(alpha, float)
+        # the bounds are parameters (set_bounds), the box unless a robot is pinned
+        self.lox, self.loy, self.hix, self.hiy = (cp.Parameter(N) for _ in range(4))
+        self.set_bounds(None, None)
+        box = [self.ux <= self.hix, self.ux >= self.lox, self.uy <= self.hiy, self.uy >= self.loy]
         # ||u - u_f||^2 up to a constant: keeps u_f in the linear term only (smaller problem data)
         dist = cp.sum_squares(self.ux) + cp.sum_squares(self.uy) - 2 * (self.ufx @ self.ux + self.ufy @ self.uy)
         self.hard = cp.Problem(cp.Minimize(dist), [lhs <= self.b, *box])
@@ -55,11 +61,28 @@ class CvxpyQP:
         self.soft = cp.Problem(cp.Minimize(dist + w * cp.sum_squares(self.s) + w * cp.sum(self.s)),
                                [lhs <= self.b + self.s, *box])
         assert self.hard.is_dpp() and self.soft.is_dpp()
-        self.opts = dict(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10,
+        # Duality gap 1e-12 (absolute and relative), not 1e-10: with a weakly active row (a
+        # multiplier ~1e-4) an interior point stops with that row's slack ~ gap / multiplier,
+        # and u off the exact (DAQP, active-set) solution by up to 4.5e-6 m/s^2 at 1e-10
+        # (turn-scale, tick 47). At 1e-12 the same states agree to <= 5e-9 on every tick of
+        # six scenes, for one more Clarabel iteration a solve (mean 11.8 -> 12.8);
+        # docs/reproduction.md "Backend agreement", python -m tools.backend_agreement.
+        self.opts = dict(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-10,
                          tol_ktratio=1e-8, max_iter=200)
         # The relaxed problem's objective is dominated by w s^2: it needs tighter tolerances
-        # for u to match the active-set solution to 1e-5 (measured: 1e-10 gives 6e-4 m/s^2).
-        self.opts_soft = {**self.opts, "tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}
+        # for u to match the active-set solution (measured on 155 infeasible random states of
+        # paper-s2: feasibility 1e-10 gives 6e-4 m/s^2; gap 1e-12 gives 1.5e-6, gap 1e-13
+        # 1.9e-8, for half an iteration more; it runs only on ticks the hard QP cannot solve).
+        self.opts_soft = {**self.opts, "tol_gap_abs": 1e-13, "tol_gap_rel": 1e-13, "tol_feas": 1e-12}
+
+    def set_bounds(self, lo: np.ndarray | None, hi: np.ndarray | None) -> None:
+        """Bounds of u = [U_x; U_y] (2N each) for the next solves; None: the box."""
+        a = self.alpha
+        lo = np.concatenate((-a, -a)) if lo is None else np.asarray(lo, float)
+        hi = np.concatenate((a, a)) if hi is None else np.asarray(hi, float)
+        n = len(a)
+        for par, val in ((self.lox, lo[:n]), (self.loy, lo[n:]), (self.hix, hi[:n]), (self.hiy, hi[n:])):
+            par.value = val
 
     def _set(self, u_f, c_x, c_y, b):
         n = len(u_f) // 2
@@ -112,6 +135,15 @@ class DaqpQP:
         self.sense_s = np.zeros(self.n + 2 * R, dtype=np.int32)
         self.negI = -np.eye(R)
         self.model = None
+        self.box = box
+        self._bounds_changed = False
+
+    def set_bounds(self, lo: np.ndarray | None, hi: np.ndarray | None) -> None:
+        """Bounds of u = [U_x; U_y] (2N each) for the next solves; None: the box."""
+        n = self.n
+        self.upper[:n] = self.upper_s[:n] = self.box if hi is None else hi
+        self.lower[:n] = self.lower_s[:n] = -self.box if lo is None else lo
+        self._bounds_changed = True
 
     def solve(self, u_f, A, b, c_x, c_y) -> QPResult:
         self.upper[self.n:] = b
@@ -121,7 +153,9 @@ class DaqpQP:
             self.model = self.daqp.Model()
             self.model.setup(self.H, -2.0 * u_f, A, self.upper, self.lower, self.sense)
         else:
-            self.model.update(f=-2.0 * u_f, A=A, bupper=self.upper)
+            self.model.update(f=-2.0 * u_f, A=A, bupper=self.upper,
+                              **({"blower": self.lower} if self._bounds_changed else {}))
+            self._bounds_changed = False
         x, _, flag, _ = self.model.solve()
         ms = (time.perf_counter() - t0) * 1e3
         if flag < 1:

@@ -19,6 +19,7 @@ import numpy as np
 import pymunk
 import pymunk.batch as pb
 
+from common.braking import brake
 from common.config import ConfigError, Scenario
 
 from .sheet import (
@@ -190,9 +191,9 @@ class World:
         np.copyto(self._Z, np.frombuffer(self._buf.float_buf(), np.complex128))
 
     def brake(self) -> np.ndarray:
-        """The onboard watchdog: per axis at alpha_i toward zero velocity, no overshoot."""
-        Pdot = self._Zf[self._robot_rows, 2:].T
-        return np.clip(-Pdot / self.dt, -self.alpha, self.alpha)
+        """The onboard watchdog: per axis at alpha_i toward zero velocity, no overshoot (the
+        one braking law, common/braking.py, that the driver and the controller assume too)."""
+        return brake(self._Zf[self._robot_rows, 2:].T, self.alpha, self.dt)
 
     def step(self, U: np.ndarray, present: np.ndarray | None = None) -> Truth:
         """Apply actuation U (2 x N) for one tick; absent or non-finite robots brake.
