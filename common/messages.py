@@ -141,6 +141,10 @@ class State(Message):
     robot: RobotId
     p: Vec2
     v: Vec2
+    # The driver's acknowledgement: the tick of the command behind the newest actuation it sent
+    # before this state (lockstep: actuation(tick - 1)). -1: no actuation yet, or that actuation
+    # was its watchdog's brake (no fresh command). Default -1 keeps older recordings decodable.
+    cmd_tick: Index = -1
 
 
 class Cmd(Message):
@@ -177,6 +181,14 @@ class ControllerStatus(Message):
     active: Annotated[list[tuple[Label, Index, Index]], msgspec.Meta(max_length=MAX_ITEMS)]
     reached: bool
     mode: Label
+    # Robots the controller planned around as uncontrolled on this tick (braking on their own
+    # watchdog), as [robot, why]: why in services/controller/control_status.py REASONS.
+    uncontrolled: Annotated[list[tuple[RobotId, Label]], msgspec.Meta(max_length=MAX_ITEMS)] = []
+
+    def check(self, n_robots: int | None) -> str | None:
+        if n_robots is not None and any(r >= n_robots for r, _ in self.uncontrolled):
+            return f"uncontrolled names a robot outside [0, {n_robots})"
+        return super().check(n_robots)
 
 
 class Target(Message):

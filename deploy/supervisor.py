@@ -332,6 +332,12 @@ class Books:
         self.fallbacks = 0
         self.end_tick: int | None = None  # tick at which the run was over (from message content)
         self.final_P: list | None = None
+        # Uncontrolled robots (ControllerStatus.uncontrolled) as intervals per robot, and per truth
+        # tick each robot's distance to its nearest robot, for the smallest one during them.
+        self._uc_open: dict[int, dict] = {}  # robot -> the interval still open
+        self._uc_closed: list[dict] = []
+        self._uc_last: tuple[int, float] | None = None  # (tick, t) of the last status
+        self._nearest = np.full((int(round(sc.t_max / sc.dt)) + 2, sc.n), np.inf)
 
     @property
     def metrics(self) -> RunMetrics:
@@ -345,11 +351,51 @@ class Books:
             return
         ms, self._truths = self._truths, []
         P = np.array([m.robots for m in ms], float).transpose(0, 2, 1)
+        self._store_nearest(np.array([m.tick for m in ms]), P)
         Q = np.array([m.obstacles for m in ms], float).reshape(len(ms), -1, 2).transpose(0, 2, 1)
         self._metrics.update_many(
             np.array([m.t for m in ms]), P, Q, self.radii[: Q.shape[2]], np.zeros(len(ms), bool),
             physics_contacts={k: np.array([getattr(m, f"contact_{k}") for m in ms])
                               for k in ("agent_agent", "agent_obstacle", "object_obstacle")})
+
+    def _store_nearest(self, ticks: np.ndarray, P: np.ndarray) -> None:
+        """Per tick (B,) and robot: the centre distance to its nearest robot, from P (B, 2, N)."""
+        if P.shape[2] != self._nearest.shape[1] or len(ticks) == 0:
+            return
+        if ticks.max() >= len(self._nearest):  # a run past t_max / dt: grow
+            grown = np.full((max(2 * len(self._nearest), int(ticks.max()) + 1), P.shape[2]), np.inf)
+            grown[: len(self._nearest)] = self._nearest
+            self._nearest = grown
+        D = np.hypot(P[:, 0, :, None] - P[:, 0, None, :], P[:, 1, :, None] - P[:, 1, None, :])  # (B, N, N)
+        D[:, np.arange(P.shape[2]), np.arange(P.shape[2])] = np.inf
+        self._nearest[ticks] = D.min(axis=2)
+
+    def _take_uncontrolled(self, m) -> None:
+        """Open an interval for a robot the status lists, close it at the first status without it."""
+        now = dict(m.uncontrolled)
+        for i in [i for i in self._uc_open if i not in now]:
+            iv = self._uc_open.pop(i)
+            iv["to_tick"], iv["to"] = m.tick, m.t
+            self._uc_closed.append(iv)
+        for i, why in now.items():
+            if i not in self._uc_open and 0 <= i < self.sc.n:
+                self._uc_open[i] = {"robot": i, "from_tick": m.tick, "from": m.t, "why": why}
+        self._uc_last = (m.tick, m.t)
+
+    def uncontrolled(self) -> list[dict]:
+        """Every uncontrolled interval so far, by start: robot, from/to (sim s; to is the first tick
+        controlled again, or the last status for one still open), why, and min_dist, the smallest
+        centre distance of any robot pair with it during the interval (true positions)."""
+        self._flush()
+        last_tick, last_t = self._uc_last or (0, 0.0)
+        open_ = [{**iv, "to_tick": last_tick, "to": last_t} for iv in self._uc_open.values()]
+        out = []
+        for iv in sorted([*self._uc_closed, *open_], key=lambda iv: (iv["from_tick"], iv["robot"])):
+            near = self._nearest[iv["from_tick"]: iv["to_tick"] + 1, iv["robot"]]
+            m = float(near.min()) if len(near) else float("inf")
+            out.append({"robot": iv["robot"], "from": round(iv["from"], 4), "to": round(iv["to"], 4),
+                        "why": iv["why"], "min_dist": round(m, 4) if np.isfinite(m) else None})
+        return out
 
     @property
     def min_d(self) -> float:
@@ -383,6 +429,10 @@ class Books:
             self.fallbacks += bool(m.fallback)
             self.qp_ms.append(m.qp_ms)
             self.tick_ms.append(m.tick_ms)
+            if m.uncontrolled or self._uc_open:
+                self._take_uncontrolled(m)
+            else:
+                self._uc_last = (m.tick, m.t)
             if m.reached:
                 self.t_reached = m.t if self.t_reached is None else self.t_reached
             else:
@@ -475,6 +525,7 @@ class Books:
             "final": {"gamma": st.gamma, "e_s": st.e_s, "e_theta": st.e_theta, "e_g": st.e_g_norm,
                       "P": self.final_P} if st else None,
             **self.metrics.safety(),
+            "uncontrolled": self.uncontrolled(),
             "max_strain": round(self.max_strain, 6),
             "controller": {"ticks": self.statuses, "tick_ms": tick_stats(self.tick_ms),
                            "qp_ms": tick_stats(self.qp_ms), "infeasible": self.infeasible,

@@ -5,6 +5,17 @@ from __future__ import annotations
 from common.verdict import why_not_reached
 
 
+def uncontrolled_line(intervals: list[dict]) -> str:
+    """The intervals on one line, `robot 2 10.31-12.05 s (no_driver, min dist 1.020 m); ...`,
+    or `none`."""
+    def one(iv: dict) -> str:
+        m = iv.get("min_dist")
+        dist = "-" if m is None else f"{m:.3f} m"
+        return f"robot {iv['robot']} {iv['from']:.2f}-{iv['to']:.2f} s ({iv['why']}, min dist {dist})"
+
+    return "; ".join(one(iv) for iv in intervals) if intervals else "none"
+
+
 def summary_table(s: dict) -> str:
     def f(x, p=3):
         return "-" if x is None else f"{x:.{p}f}"
@@ -22,6 +33,7 @@ def summary_table(s: dict) -> str:
                          f"virtual-obst {f(md['virtual_obstacle'])}  polygon-obst {f(md['polygon_obstacle'])}"),
         ("violations", "  ".join(f"{k}={n}" for k, n in s["violations"].items())),
         ("contacts", "  ".join(f"{k}={n}" for k, n in s["contacts"].items()) + f"  max_strain={s['max_strain']:.3f}"),
+        *([("uncontrolled", uncontrolled_line(s["uncontrolled"]))] if "uncontrolled" in s else []),
         ("controller", f"ticks={ctl['ticks']}  tick p50={f(ctl['tick_ms']['p50'])} ms  "
                        f"infeasible={ctl['infeasible']}  fallbacks={ctl['fallbacks']}"),
         ("stack", f"wall={st['wall_s']:.1f} s  realtime_factor={f(st['realtime_factor'], 2)}  "

@@ -7,6 +7,12 @@ it (DESIGN §5): a robot state older than K is predicted forward with the
 double-integrator model (the last command while the driver would still hold
 it, braking after), and obstacles are extrapolated from their tracks with their
 radii inflated by the distance they could have moved unseen.
+
+Per robot it also knows whether its commands are being applied (the driver's token,
+the age of its newest state, the state's acknowledgement State.cmd_tick:
+services/controller/control_status.py). An uncontrolled robot brakes on its own, so its
+stale state is predicted braking from its last known state, the core plans around it
+(`uncontrolled=`), and ControllerStatus.uncontrolled reports it.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from common.node import (
     setup_logging,
 )
 from services.controller.cbf_rows import Obstacles
+from services.controller.control_status import ControlStatus
 from services.controller.core import Controller
 
 SERVICE = "controller"
@@ -134,10 +141,15 @@ def main(argv: list[str] | None = None) -> int:
                     and tracker.wait_for(["tracker"], 2.0)):
                 log.warning("event=participants_missing drivers=%s tracker=%s", sorted(drivers.alive),
                             sorted(tracker.alive))
+        elif not drivers.wait_for([f"driver-{i}" for i in range(n)], 0.5):
+            # realtime too, briefly: a driver whose token has not reached us yet would be flagged
+            # uncontrolled (no_driver) on the first ticks
+            log.warning("event=participants_missing drivers=%s", sorted(drivers.alive))
         log.info("event=start pid=%d mode=%s backend=%s form=%s", os.getpid(), mode, args.backend, ctrl.form)
         states: dict[int, State] = {}
         state_keys = [T.state(i) for i in range(n)]
         driver_names = [f"driver-{i}" for i in range(n)]
+        control = ControlStatus(n, args.cmd_timeout)
         tracks: Tracks | None = None
         U_hist: dict[int, np.ndarray] = {}  # tick -> U (2 x n) sent for it, the last HISTORY ticks
         latency: deque[int] = deque(maxlen=50)  # ticks between K and the freshest state, per tick
@@ -184,18 +196,32 @@ def main(argv: list[str] | None = None) -> int:
             # All states as received in one call (3.8 -> 2.9 us at N = 5), then the stale ones replaced
             PPdot = np.array([(*states[i].p, *states[i].v) for i in range(n)], float).T.copy()
             P, Pdot = PPdot[:2], PPdot[2:]
+            # who is controlled: token, newest state that crossed (delivered or withheld), its ack
+            ticks = [states[i].tick for i in range(n)]
+            uncontrolled = control.update(K, [name in live for name in driver_names], ticks,
+                                          [states[i].cmd_tick for i in range(n)],
+                                          heard=[bus.last_tick.get(k, -1) for k in state_keys])
+            for i, v in control.changes:
+                if v.controlled:
+                    log.info("event=controlled tick=%d robot=%d", K, i)
+                else:
+                    log.warning("event=uncontrolled tick=%d robot=%d why=%s state_tick=%d cmd_tick=%d", K, i,
+                                v.why, ticks[i], states[i].cmd_tick)
             for i, s in states.items():
                 if s.tick < K + L:  # stale: predict forward with the commands sent meanwhile (DESIGN §5)
                     nan = np.full((2, n), np.nan)
                     u = np.array([U_hist.get(k - L, nan)[:, i] for k in range(s.tick, min(K + L, s.tick + HISTORY))])
-                    hold = len(u) if driver_names[i] in live else 0  # no driver: the world brakes it
+                    # uncontrolled (no driver, frozen, commands not applied): it brakes at its limit
+                    # from its last known state, its own watchdog's behaviour
+                    hold = 0 if uncontrolled[i] else len(u)
                     P[:, i], Pdot[:, i] = predict_state(s.p, s.v, u.reshape(-1, 2), K + L - s.tick, hold,
                                                         float(sc.alpha[i]), dt)
             extra = 0.0 if tracks is None else max(K + L - tracks.tick, 0) * dt
-            U, d = ctrl.step(P, Pdot, obstacles_from_tracks(tracks, extra), K * dt)
+            U, d = ctrl.step(P, Pdot, obstacles_from_tracks(tracks, extra), K * dt, uncontrolled=uncontrolled)
             t = K * dt
             for i, u_i in enumerate(U.T.tolist()):
                 pub_cmd[i].put(Cmd(tick=K, t=t, robot=i, u=u_i, fallback=d.fallback))
+            control.sent(K)
             U_hist[K] = U
             while (oldest := next(iter(U_hist))) <= K - HISTORY:  # keys in insertion (tick) order
                 del U_hist[oldest]
@@ -205,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
                 tick=K, t=t, gamma=d.gamma, e_s=d.e_s, e_theta=d.e_theta, e_g=d.e_g.tolist(),
                 e_g_norm=d.e_g_norm, min_h={k: v for k, v in d.min_h.items() if math.isfinite(v)},  # no row: no key
                 qp_ms=d.solve_ms, tick_ms=ms, slack=d.slack, fallback=d.fallback, infeasible=d.infeasible,
-                active=[list(a) for a in d.active[:64]], reached=d.reached, mode=mode))
+                active=[list(a) for a in d.active[:64]], reached=d.reached, mode=mode,
+                uncontrolled=control.uncontrolled))
             done_tick = K
             stats.write(lambda: _stats(ctrl, bus, tick_ms, hops))
         stats.write(lambda: _stats(ctrl, bus, tick_ms, hops), force=True)

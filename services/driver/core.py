@@ -22,6 +22,11 @@ In both modes a command is also checked against the robot's own tick (from the
 newest odometry): one for a tick the robot has not reached is implausible
 ("future"), and one computed from a state cmd_timeout_ticks or more ticks old
 can never be fresh ("expired").
+
+Acknowledgement. `applied_tick` is the tick of the command the newest actuation
+applied, -1 when it braked on the watchdog (or before any actuation). The node
+sends it in every state report (State.cmd_tick), so the controller knows whether
+its commands are being applied (services/controller/control_status.py).
 """
 
 from __future__ import annotations
@@ -102,6 +107,7 @@ class DriverCore:
         self.cmd_key: tuple[int, int] | None = None  # (tick, seq) of the last accepted command
         self.cmd_u: tuple[float, float] | None = None  # its saturated acceleration
         self.cmd_stamp: float | None = None  # its time on the watchdog clock
+        self.applied_tick = -1  # tick of the command the newest actuation applied; -1: braked / none
 
         self.accepted = 0
         self.saturated = 0
@@ -191,12 +197,15 @@ class DriverCore:
         """Acceleration to apply now -> (u (2,), braking).
 
         `now` is the tick (lockstep) or wall time in seconds (realtime). A fresh
-        command is held; otherwise the robot brakes at alpha from its newest
-        odometry velocity (common.braking.brake), which lands it at rest and keeps
-        it there. Before any odometry the velocity is unknown and u = 0.
+        command is held (its tick becomes `applied_tick`); otherwise the robot brakes
+        at alpha from its newest odometry velocity (common.braking.brake), which lands
+        it at rest and keeps it there (`applied_tick` -1). Before any odometry the
+        velocity is unknown and u = 0.
         """
         if self.fresh(now):
+            self.applied_tick = self.cmd_key[0]
             return np.array(self.cmd_u), False  # a fresh array: the caller may change it
+        self.applied_tick = -1
         self.braking_ticks += 1
         v = self.odom.v if self.odom is not None else np.full(2, np.nan)
         return brake(v, self.alpha, self.dt), True

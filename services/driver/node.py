@@ -1,7 +1,8 @@
 """Driver node: one per robot (`python -m services.driver --robot I`).
 
-odom(k) from the world -> state(k) to the controller; cmd(k) from the
-controller -> checked by the core -> actuation(k) to the world. Lockstep: after
+odom(k) from the world -> state(k) to the controller, acknowledging the command
+its last actuation applied (State.cmd_tick); cmd(k) from the controller ->
+checked by the core -> actuation(k) to the world. Lockstep: after
 reporting state(k) it waits for cmd(k) while the controller is alive (or until
 the wall deadline), then actuates; with no fresh command the core brakes.
 Realtime: state on every odom, actuation on every odom and every command.
@@ -125,7 +126,9 @@ def main(argv: list[str] | None = None) -> int:
                 last = m
                 if not realtime:
                     bus.set_clock(m.tick)  # lockstep: the fault layer's delays count in ticks
-                pub_state.put(State(tick=m.tick, t=m.t, robot=i, p=m.p, v=m.v))
+                # cmd_tick: the command the last actuation applied (lockstep: actuation(k-1)); not in
+                # the digest, so the chain stays what it was (a pure function of p, v per tick)
+                pub_state.put(State(tick=m.tick, t=m.t, robot=i, p=m.p, v=m.v, cmd_tick=core.applied_tick))
                 state_chain.add(m.tick, (m.tick, *m.p, *m.v))
                 now = time.monotonic()
                 sent_at[m.tick] = now
@@ -142,7 +145,8 @@ def main(argv: list[str] | None = None) -> int:
                            and "controller" in ctrl.alive and time.monotonic() < deadline):
                         take_cmds(cmd_sub.recv(timeout=0.05))
                         if time.monotonic() > resend:  # a state lost to a link still coming up
-                            pub_state.put(State(tick=m.tick, t=m.t, robot=i, p=m.p, v=m.v))
+                            pub_state.put(State(tick=m.tick, t=m.t, robot=i, p=m.p, v=m.v,
+                                                cmd_tick=core.applied_tick))
                             resend = time.monotonic() + 1.0
                     take_cmds(cmd_sub.poll())
                     if bus.last_tick.get(cmd_key, -1) < m.tick:

@@ -252,3 +252,55 @@ def test_digest_chain_checkpoints_equal_an_eager_running_sha256():
             kept.append((tick, eager.hexdigest()))
         got = chain.checkpoints()
         assert got == dict(kept) and list(got) == list(dict(kept))
+
+
+# ---------------------------------------------------------------- acknowledgement (State.cmd_tick)
+
+
+def test_applied_tick_is_the_command_behind_the_last_actuation_and_minus_1_when_braking():
+    """Lockstep loop: state(k) carries applied_tick from actuation(k - 1) (issue 18)."""
+    c = DriverCore(0, ALPHA, DT, cmd_timeout_ticks=3)
+    acks = {}
+    for k in range(12):
+        c.on_odom(k, k * DT, [0.0, 0.0], [0.1, 0.0])
+        acks[k] = c.applied_tick  # what the node puts in State(k)
+        if k <= 4:  # the controller dies after cmd(4)
+            assert c.on_cmd(k, k, [1.0, 0.0])[0]
+        c.actuation(k)
+    assert acks[0] == -1  # no actuation yet
+    assert [acks[k] for k in range(1, 6)] == [0, 1, 2, 3, 4]
+    # cmd(4) held by actuation(5), actuation(6); actuation(7) brakes: state(8) says -1
+    assert [acks[k] for k in range(6, 12)] == [4, 4, -1, -1, -1, -1]
+    c.on_odom(12, 0.12, [0.0, 0.0], [0.0, 0.0])
+    assert c.on_cmd(12, 0, [0.5, 0.0]) == (True, "ok")  # a restarted controller
+    c.actuation(12)
+    assert c.applied_tick == 12
+
+
+def test_rejected_commands_are_not_acknowledged():
+    c = core_at(10)
+    c.on_cmd(9, 0, [1.0, 0.0])
+    c.on_cmd(11, 1, [2.0, 0.0])  # future: rejected
+    c.on_cmd(10, 2, [math.nan, 0.0])
+    c.actuation(10)
+    assert c.applied_tick == 9
+
+
+def test_realtime_applied_tick_follows_the_receive_time_watchdog():
+    c = core_at(10, realtime=True)
+    c.on_cmd(10, 0, [1.0, 0.0], now=100.0)
+    c.actuation(100.0)
+    assert c.applied_tick == 10
+    c.actuation(100.031)  # past 3 periods: the watchdog brakes
+    assert c.applied_tick == -1
+
+
+def test_state_carries_cmd_tick_and_old_states_decode_as_minus_1():
+    from common.messages import MessageError, State, decode, encode
+
+    s = State(tick=5, t=0.05, stamp_ns=1, seq=5, robot=0, p=(0.0, 1.0), v=(0.0, 0.0), cmd_tick=4)
+    assert decode(State, encode(s)).cmd_tick == 4
+    old = b'{"tick":5,"t":0.05,"stamp_ns":1,"seq":5,"robot":0,"p":[0.0,1.0],"v":[0.0,0.0]}'
+    assert decode(State, old).cmd_tick == -1  # recordings from before the field
+    with pytest.raises(MessageError, match="cmd_tick"):
+        decode(State, old[:-1] + b',"cmd_tick":-2}')
