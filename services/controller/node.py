@@ -42,6 +42,7 @@ from services.controller.core import Controller
 
 SERVICE = "controller"
 HISTORY = 256  # ticks of sent commands kept, to predict stale states
+MAX_UNCERTAINTY = 2.0  # [m] a long-lost robot's uncertainty, capped (as stale tracks' inflation)
 
 
 def predict_state(p, v, u_last, ticks: int, hold: int, alpha: float, dt: float):
@@ -207,17 +208,32 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     log.warning("event=uncontrolled tick=%d robot=%d why=%s state_tick=%d cmd_tick=%d", K, i,
                                 v.why, ticks[i], states[i].cmd_tick)
+            uncertainty = None
             for i, s in states.items():
                 if s.tick < K + L:  # stale: predict forward with the commands sent meanwhile (DESIGN §5)
                     nan = np.full((2, n), np.nan)
                     u = np.array([U_hist.get(k - L, nan)[:, i] for k in range(s.tick, min(K + L, s.tick + HISTORY))])
-                    # uncontrolled (no driver, frozen, commands not applied): it brakes at its limit
-                    # from its last known state, its own watchdog's behaviour
-                    hold = 0 if uncontrolled[i] else len(u)
-                    P[:, i], Pdot[:, i] = predict_state(s.p, s.v, u.reshape(-1, 2), K + L - s.tick, hold,
-                                                        float(sc.alpha[i]), dt)
+                    u = u.reshape(-1, 2)
+                    ahead, a_i = K + L - s.tick, float(sc.alpha[i])
+                    # Two stories since its last state: it applied the commands sent (up to its
+                    # driver's watchdog), or it has been braking on its own. An uncontrolled robot
+                    # (no driver, frozen, commands not applied) is planned as braking, a
+                    # controlled one as obeying; either way the other story's distance from it
+                    # is its uncertainty, with what the acceleration error adds over the time.
+                    # (an uncontrolled one obeyed at most its driver's watchdog's worth of them)
+                    obeys = predict_state(s.p, s.v, u, ahead,
+                                          min(len(u), args.cmd_timeout) if uncontrolled[i] else len(u), a_i, dt)
+                    brakes = predict_state(s.p, s.v, u, ahead, 0, a_i, dt)
+                    P[:, i], Pdot[:, i] = brakes if uncontrolled[i] else obeys
+                    tau = ahead * dt
+                    r = float(np.hypot(*(obeys[0] - brakes[0]))) + 0.5 * sc.cbf.accel_error * tau * tau
+                    if r > 0.0:
+                        if uncertainty is None:
+                            uncertainty = np.zeros(n)
+                        uncertainty[i] = min(r, MAX_UNCERTAINTY)
             extra = 0.0 if tracks is None else max(K + L - tracks.tick, 0) * dt
-            U, d = ctrl.step(P, Pdot, obstacles_from_tracks(tracks, extra), K * dt, uncontrolled=uncontrolled)
+            U, d = ctrl.step(P, Pdot, obstacles_from_tracks(tracks, extra), K * dt, uncontrolled=uncontrolled,
+                             uncertainty=uncertainty)
             t = K * dt
             for i, u_i in enumerate(U.T.tolist()):
                 pub_cmd[i].put(Cmd(tick=K, t=t, robot=i, u=u_i, fallback=d.fallback))

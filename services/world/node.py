@@ -128,6 +128,10 @@ def main(argv: list[str] | None = None) -> int:
             # the tick's critical path first (tracker, drivers); what observers want after it
             pub_det.put(Detections(tick=k, t=t, obstacles=[Detection(id=j, p=q.tolist(), r=r)
                                                              for j, q, r in world.detections()]))
+            # only drivers up when odom(k) goes out can answer it (a driver's token follows its
+            # odom subscription): one restarted mid-tick misses odom(k), and waiting for its
+            # actuation(k) would stall a lockstep run for the whole deadline
+            sent_to = alive.alive
             for i in range(n):
                 pub_odom[i].put(Odom(tick=k, t=t, robot=i, p=P[:, i].tolist(), v=Pdot[:, i].tolist()))
             tr = world.ground_truth()
@@ -155,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
                 while not bus.stopping:
                     take(act_sub.poll())
                     # wait for the drivers whose actuation(k) has not crossed and that are alive
-                    waiting = [name for key, name in drivers if last_tick.get(key, -1) < k]
+                    waiting = [name for key, name in drivers if last_tick.get(key, -1) < k and name in sent_to]
                     if not waiting or time.monotonic() > deadline or alive.alive.isdisjoint(waiting):
                         break
                     take(act_sub.recv(timeout=min(0.05, max(deadline - time.monotonic(), 0.0))))

@@ -28,8 +28,14 @@ def check(s: dict, scene: str, rc: int) -> None:
         assert not s["target_feasible"] and "d_max" in s["target_problems"][0]
 
 
-@pytest.mark.parametrize("backend", ["cvxpy", "daqp"])
-@pytest.mark.parametrize("scene", REACHABLE)
+# Every scene through DAQP; through CVXPY only the quick one: on the same states the two agree
+# to 5e-8 m/s^2 and their closed-loop runs to 1.3e-5 m (tests/unit/test_qp_backends.py,
+# docs/reproduction.md "Backend agreement"), and the CVXPY runs cost ~90 s of make test. The
+# whole matrix, both backends: docs/reproduction.md "The scenes of issue 12".
+SIM_RUNS = [(scene, "daqp") for scene in REACHABLE] + [("unreachable", "cvxpy")]
+
+
+@pytest.mark.parametrize("scene,backend", SIM_RUNS)
 def test_scene_through_sim(tmp_path, capsys, scene, backend):
     out = tmp_path / "run"
     rc = main(["sim", scene, "--backend", backend, "--out", str(out), "--quiet"])

@@ -112,13 +112,22 @@ def test_kill_9_mid_run(tmp_path, victim):
     assert not any(s["contacts"].values()) and s["reached"], s
     sc = load_scenario("paper-s1")
     last = min(max(obs.P) - 1, round(s["t_end"] / sc.dt))  # then the stack stops, controller first
-    stretches = {i: braking_stretches(obs, i, k_kill, last) for i in range(4)}
+    first = dict.fromkeys(range(4), k_kill)
+    if victim == "driver-2":
+        # The braking starts where the world stopped getting robot 2's actuations (its log), not
+        # where the observer did: under load the observer lags, and what the dead driver still
+        # had queued for the observer's link died with it (seen: 60 ticks of commanded motion
+        # counted as "braking").
+        m = re.search(r"event=robots_absent tick=(\d+) robots=\[[^\]]*\b2\b", up.log("world"))
+        assert m, "the world never braked robot 2"
+        first[2] = int(m.group(1))
+    stretches = {i: braking_stretches(obs, i, first[i], last) for i in range(4)}
     figures = [check_braking(obs, i, a, b, float(sc.alpha[i]), sc.dt) for i in range(4) for a, b in stretches[i]]
     print(victim, "braking:", figures)
     if victim == "driver-2":
         assert s["stack"]["absent_robot_ticks"] > 0  # robot 2 braked on its own while its driver was gone
         a, b = stretches[2][0]  # the world braked it from the first tick without its driver
-        assert b - a > 20 and a <= k_kill + 50, (stretches, figures)
+        assert b - a > 20 and a == first[2], (stretches, figures)
     elif victim == "controller":
         gap = [k for k in range(k_kill, last) if len(obs.cmds.get(k, ())) < 4]
         assert gap, "no tick without commands after the controller was killed"
