@@ -15,7 +15,12 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["brake", "braking_distance"]
+__all__ = ["ONBOARD_WATCHDOG_PERIODS", "brake", "braking_distance"]
+
+# A robot that gets no actuation for this many control periods brakes on its own (the
+# world's onboard watchdog in realtime; the controller counts a robot whose states stop
+# for as long as braking: services/controller/control_status.py).
+ONBOARD_WATCHDOG_PERIODS = 3
 
 
 def _alpha_like(alpha, shape: tuple[int, ...]) -> np.ndarray:

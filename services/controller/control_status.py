@@ -17,7 +17,8 @@ and, once it has published the tick's commands (to every robot), `sent(K)`.
 Rules, with T = cmd_timeout (the drivers' watchdog, in control periods):
 
 - `no_driver`: the liveliness token is absent (killed, crashed, restarting).
-- `stale_state`: K - heard >= T. Nothing has crossed from the driver for T periods: a
+- `stale_state`: K - heard >= S, S = min(T, the robot's onboard watchdog: 3 periods; the
+  node passes it as stale_after). Nothing has crossed from the driver for S periods: a
   process that is frozen (SIGSTOP) or wedged keeps its token but stops reporting. Ages
   are in ticks against K in both modes; in realtime a tick is a wall period, so this is
   the wall age of the newest state. States dropped or delayed by the fault layer do not
@@ -73,10 +74,16 @@ CONTROLLED = Verdict(True)
 class ControlStatus:
     """Per robot of `n`: controlled or not, from presence, state age and acknowledgements."""
 
-    def __init__(self, n: int, cmd_timeout: int, history: int = 1024):
+    def __init__(self, n: int, cmd_timeout: int, history: int = 1024, stale_after: int | None = None):
+        """stale_after: periods without a state before `stale_state` (default cmd_timeout);
+        the node passes the robot's onboard watchdog when that is shorter, since a robot whose
+        driver stopped brakes after it (common.braking.ONBOARD_WATCHDOG_PERIODS)."""
         if cmd_timeout < 1:
             raise ValueError(f"cmd_timeout must be >= 1 control period, got {cmd_timeout!r}")
         self.n, self.T = int(n), int(cmd_timeout)
+        self.S = self.T if stale_after is None else int(stale_after)
+        if self.S < 1:
+            raise ValueError(f"stale_after must be >= 1 control period, got {stale_after!r}")
         self._sent: deque[int] = deque(maxlen=max(history, 2 * self.T + 2))  # ascending ticks
         self._verdicts = [CONTROLLED] * self.n
         self.mask = np.zeros(self.n, bool)  # True: uncontrolled (what Controller.step takes)
@@ -103,7 +110,7 @@ class ControlStatus:
         """The first rule that holds for one robot at tick K, or None."""
         if not alive:
             return "no_driver"
-        if K - heard >= self.T:
+        if K - heard >= self.S:
             return "stale_state"
         if self.unacked(state_tick, cmd_tick) > self.T:
             return "no_ack"
@@ -117,10 +124,10 @@ class ControlStatus:
         heard = state_tick if heard is None else heard
         self.changes = []
         newest = self._sent[-1] if self._sent else -1
-        T = self.T
+        S = self.S
         for i in range(self.n):
             s_i, c_i = state_tick[i], cmd_tick[i]
-            if alive[i] and K - max(heard[i], s_i) < T and newest <= c_i:
+            if alive[i] and K - max(heard[i], s_i) < S and newest <= c_i:
                 why = None  # the usual case, decided without the scan: nothing sent after the ack
             else:
                 why = self.reason(K, bool(alive[i]), max(int(heard[i]), int(s_i)), int(s_i), int(c_i))

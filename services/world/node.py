@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 
+from common.braking import ONBOARD_WATCHDOG_PERIODS
 from common.bus import Bus
 from common.messages import Actuation, Clock, Detection, Detections, Event, Odom, Sheet, Truth
 from common.node import (
@@ -153,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
                 while not bus.stopping and (left := deadline - time.monotonic()) > 0:
                     take(act_sub.recv(timeout=left))
                 take(act_sub.poll())
-                present = (time.monotonic() - got_at) < 3 * dt
+                present = (time.monotonic() - got_at) < ONBOARD_WATCHDOG_PERIODS * dt
             else:
                 deadline = time.monotonic() + args.deadline
                 while not bus.stopping:

@@ -194,3 +194,17 @@ def test_the_mask_is_a_copy_and_bad_timeout_is_refused():
     assert cs.update(1, [False, True], [1, 1], [-1, -1]).tolist() == [True, False]
     with pytest.raises(ValueError):
         ControlStatus(2, 0)
+
+
+def test_stale_after_the_onboard_watchdog_when_it_is_shorter():
+    """The node passes stale_after = the robot's onboard watchdog (3 periods): a frozen driver's
+    robot brakes after that long, so the controller must stop counting on it as soon."""
+    loop = Loop()
+    loop.cs = ControlStatus(N, T, stale_after=3)
+    for K in range(50):
+        loop.tick(K)
+    loop.frozen[1] = True  # states stop at 49
+    assert not loop.tick(50)[1] and not loop.tick(51)[1]
+    assert loop.tick(52)[1] and loop.cs.verdict(1).why == "stale_state"
+    with pytest.raises(ValueError, match="stale_after"):
+        ControlStatus(N, T, stale_after=0)
