@@ -47,7 +47,13 @@ def test_scene_through_sim(tmp_path, capsys, scene, backend):
         assert "warning:" in cap.err and "unreachable.toml: target needs robots 0 and 2" in cap.err
 
 
-@pytest.mark.parametrize("scene", REACHABLE)
+# Through the stack: the meshed polygon (hexagon-gap), the outline (held-rectangle) and the
+# stop short (unreachable); octagon-4 and turn-scale pass the stack too (docs/reproduction.md)
+# but cost ~45 s more of make test for what the sim tests already check.
+STACK_RUNS = ["hexagon-gap", "held-rectangle", "unreachable"]
+
+
+@pytest.mark.parametrize("scene", STACK_RUNS)
 def test_scene_through_the_stack(tmp_path, scene):
     rc, s, _ = run_up(scene, "--no-record", out=tmp_path / "run", ns=f"t-scene-{scene}", timeout=300)
     assert s["mode"] == "lockstep" and s["failed_service"] is None
