@@ -18,8 +18,7 @@ import numpy as np
 __all__ = ["ONBOARD_WATCHDOG_PERIODS", "brake", "braking_distance"]
 
 # A robot that gets no actuation for this many control periods brakes on its own (the
-# world's onboard watchdog in realtime; the controller counts a robot whose states stop
-# for as long as braking: services/controller/control_status.py).
+# world's onboard watchdog in realtime).
 ONBOARD_WATCHDOG_PERIODS = 3
 
 

@@ -17,8 +17,8 @@ and, once it has published the tick's commands (to every robot), `sent(K)`.
 Rules, with T = cmd_timeout (the drivers' watchdog, in control periods):
 
 - `no_driver`: the liveliness token is absent (killed, crashed, restarting).
-- `stale_state`: K - heard >= S, S = min(T, the robot's onboard watchdog: 3 periods; the
-  node passes it as stale_after). Nothing has crossed from the driver for S periods: a
+- `stale_state`: K - heard >= S (S = stale_after, T by default: the node keeps T, see
+  services/controller/node.py for why not the onboard watchdog's 3 periods). Nothing has crossed from the driver for S periods: a
   process that is frozen (SIGSTOP) or wedged keeps its token but stops reporting. Ages
   are in ticks against K in both modes; in realtime a tick is a wall period, so this is
   the wall age of the newest state. States dropped or delayed by the fault layer do not
@@ -75,9 +75,7 @@ class ControlStatus:
     """Per robot of `n`: controlled or not, from presence, state age and acknowledgements."""
 
     def __init__(self, n: int, cmd_timeout: int, history: int = 1024, stale_after: int | None = None):
-        """stale_after: periods without a state before `stale_state` (default cmd_timeout);
-        the node passes the robot's onboard watchdog when that is shorter, since a robot whose
-        driver stopped brakes after it (common.braking.ONBOARD_WATCHDOG_PERIODS)."""
+        """stale_after: periods without a state before `stale_state` (default cmd_timeout)."""
         if cmd_timeout < 1:
             raise ValueError(f"cmd_timeout must be >= 1 control period, got {cmd_timeout!r}")
         self.n, self.T = int(n), int(cmd_timeout)

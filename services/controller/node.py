@@ -24,7 +24,7 @@ from collections import deque
 
 import numpy as np
 
-from common.braking import ONBOARD_WATCHDOG_PERIODS, brake
+from common.braking import brake
 from common.bus import Bus
 from common.messages import Cmd, ControllerStatus, State, Target, Tracks
 from common.node import (
@@ -150,7 +150,12 @@ def main(argv: list[str] | None = None) -> int:
         states: dict[int, State] = {}
         state_keys = [T.state(i) for i in range(n)]
         driver_names = [f"driver-{i}" for i in range(n)]
-        control = ControlStatus(n, args.cmd_timeout, stale_after=min(args.cmd_timeout, ONBOARD_WATCHDOG_PERIODS))
+        # stale after cmd_timeout periods, not the onboard watchdog's 3: at 3, realtime runs with
+        # 20 +- 10 ms of delay flagged robots falsely ~40 times a run, and each false flag brakes
+        # a robot that was obeying (measured: not reached, 45 violation ticks). The price: a
+        # frozen driver's robot is planned as obeying for 3 periods while it brakes (2-3 mm
+        # past D_min under SIGSTOP, docs/resilience.md §5).
+        control = ControlStatus(n, args.cmd_timeout)
         tracks: Tracks | None = None
         U_hist: dict[int, np.ndarray] = {}  # tick -> U (2 x n) sent for it, the last HISTORY ticks
         latency: deque[int] = deque(maxlen=50)  # ticks between K and the freshest state, per tick
