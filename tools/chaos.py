@@ -36,7 +36,9 @@ and the next two). Two kinds of rows (--rows):
 Realtime records carry, besides the lockstep fields, delay_ms / jitter_ms, the
 action done (kind, service, pid, at_s sim time, resumed_at_s for SIGSTOP, the
 restarted pids), summary.json's `uncontrolled` intervals ({robot, from, to, why,
-min_dist}) and stack.restarts / stack.deadline_misses. Expectations (exit 1 if
+min_dist}) and stack.restarts / stack.deadline_misses, plus the commit the services ran
+from (`code`) and the machine's 1-min load average at the start and at most during the
+run (other work on the CPUs makes realtime ticks late). Expectations (exit 1 if
 broken): no contact in any run; no violation with drop <= 0.1 and delay <= one
 control period (the scenario's dt), and in every kill / SIGSTOP run; a kill /
 SIGSTOP run must also reach the target, and one of a driver must show an
@@ -438,6 +440,7 @@ def run_one_rt(item: dict, out: Path) -> dict:
         faults = out / "faults" / f"rt-drop{item['drop']:g}-delay{item['delay_ms']:g}ms.toml"
         faults.write_text(rt_faults_toml(item["drop"], item["delay_ms"], item["jitter_ms"]))
         cmd[5:5] = ["--faults", str(faults)]
+    code_version = _code_version()
     t0 = time.monotonic()
     load, stop = [os.getloadavg()[0]], threading.Event()
     sampler = threading.Thread(target=_sample_load, args=(load, stop), daemon=True)
@@ -450,7 +453,7 @@ def run_one_rt(item: dict, out: Path) -> dict:
     if done is not None and "pid" in done:
         done["restarted_pids"] = [p for p in _pids(run_dir, done["service"]) if p != done["pid"]][-3:]
     rec = {"mode": "realtime", **{k: v for k, v in item.items() if k != "action"},
-           "action": done, "t_max": sc.t_max, "dt": sc.dt, "exit_code": code,
+           "action": done, "t_max": sc.t_max, "dt": sc.dt, "exit_code": code, "code": code_version,
            "wall_s": round(time.monotonic() - t0, 1), "load_at_start": round(load[0], 2),
            "load_max": round(max(load), 2), "run_dir": str(run_dir),
            "reproduce": (f"flexform chaos --realtime --scenarios {item['scenario']} --seeds {item['seed']} "
@@ -466,6 +469,19 @@ def run_one_rt(item: dict, out: Path) -> dict:
                restarts=stack.get("restarts"), state_to_cmd_ms=stack.get("state_to_cmd_ms"))
     rec["as_expected"], rec["why"], rec["uncontrolled_hit"] = _rt_expect(rec, s, sc)
     return rec
+
+
+def _code_version() -> str | None:
+    """The commit the run's services came from ('+dirty': common/, services/ or deploy/ differ
+    from it): code can change between the runs of a long matrix."""
+    try:
+        sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--", "common", "services",
+                                "deploy"], capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (sha + ("+dirty" if dirty else "")) or None
 
 
 def _sample_load(out: list[float], stop: threading.Event) -> None:
