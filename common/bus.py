@@ -233,8 +233,27 @@ class Publisher:
             time.sleep(0.02)
         return True
 
+    @property
+    def published(self) -> int:
+        """Messages put so far (their seqs are 0 .. published - 1)."""
+        return self._seq
+
     def undeclare(self) -> None:
         self._pub.undeclare()
+
+
+def write_ledger(run_dir: str | os.PathLike, service: str, counts: dict[str, int]) -> None:
+    """<run>/published/<service>-<pid>.json: what this process published, per key. Written at a
+    clean close (the counts are final); a process killed -9 leaves none, and the run's account
+    says its keys cannot be checked (services.recorder.ledger)."""
+    from pathlib import Path
+
+    folder = Path(run_dir) / "published"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{service}-{os.getpid()}.json"
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(msgspec.json.encode({"service": service, "pid": os.getpid(), "published": counts}).decode())
+    tmp.replace(path)
 
 
 class Subscription:
@@ -438,6 +457,13 @@ class Bus:
         pub = Publisher(self, self._own(key), msg_type, reliable)
         self._pubs.append(pub)
         return pub
+
+    def published(self) -> dict[str, int]:
+        """Messages put per key by this process (every publisher it declared)."""
+        out: dict[str, int] = {}
+        for pub in self._pubs:
+            out[pub.key] = out.get(pub.key, 0) + pub.published
+        return out
 
     def subscribe(self, key_expr: str, msg_type: type[Message] | None, *,
                   latest_only: bool = False, n_robots: int | None = None,
@@ -660,6 +686,12 @@ class Bus:
                 return
             self._closed = True
         self.request_stop()
+        run_dir = os.environ.get(ENV_RUN_DIR)
+        if run_dir:
+            try:
+                write_ledger(run_dir, self.service, self.published())
+            except OSError as e:  # the run's account will say this process's counts are unknown
+                log.warning("service=%s event=ledger_failed error=%s", self.service, e)
         for obj in [*self._subs, self._admin, *self._watches, *self._pubs, self._token]:
             try:
                 if obj is not None:

@@ -21,8 +21,10 @@ limit a policy to messages with from_tick <= tick < to_tick (both modes).
 Several policies on one key compose: dropped if any drops, delays add.
 
 Never faulted (PROTECTED): admin/faults (the policy channel itself), world/truth
-and world/events (the observer's ground truth). Liveliness tokens are not
-samples and never reach the layer.
+and world/events (the observer's ground truth), controller/status and
+supervisor/events (how the world learns that the run is over: it ends the run on
+the status that holds the target, or on the supervisor's halt). Liveliness tokens
+are not samples and never reach the layer.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import zenoh
 
 from common.config import ConfigError, _Reader, read_toml
 
-PROTECTED = ("admin/faults", "world/truth", "world/events")
+PROTECTED = ("admin/faults", "world/truth", "world/events", "controller/status", "supervisor/events")
 BLOCK = 4096  # Gilbert-Elliott chain restarts every BLOCK seqs (bounded, pure)
 MAX_UNITS = 1e6  # longest delay, jitter or reorder step (ticks or ms)
 MAX_TICK = 2**53

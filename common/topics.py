@@ -44,6 +44,7 @@ _FIXED = {
     "world/obstacles/detections": Kind.DETECTIONS,
     "world/sheet": Kind.SHEET,
     "world/events": Kind.EVENTS,
+    "supervisor/events": Kind.EVENTS,  # restarts, the halt request (its own key: its own seq)
     "world/truth": Kind.TRUTH,
     "obstacles/tracks": Kind.TRACKS,
     "controller/status": Kind.STATUS,
@@ -125,6 +126,10 @@ class Topics:
 
     def truth(self) -> str:
         return self._k("world/truth")
+
+    def supervisor_events(self) -> str:
+        """The supervisor's events: a restart, the request that the world end the run (halt)."""
+        return self._k("supervisor/events")
 
     # robots / drivers
     def state(self, i: int | None = None) -> str:

@@ -19,6 +19,23 @@ def held(t_now: float, t_reached: float | None, hold_s: float) -> bool:
     return t_reached is not None and t_now - t_reached >= hold_s - HOLD_TOL_S
 
 
+class HoldRule:
+    """When a run is over by its target: fed every controller status in tick order, says
+    on which one the target, reached without a break since t_reached, has been held hold_s.
+    The world ends the run with it and the supervisor's books judge with it: one rule."""
+
+    def __init__(self, hold_s: float):
+        self.hold_s = hold_s
+        self.t_reached: float | None = None
+
+    def take(self, t: float, reached: bool) -> bool:
+        if not reached:
+            self.t_reached = None
+        elif self.t_reached is None:
+            self.t_reached = t
+        return held(t, self.t_reached, self.hold_s)
+
+
 def run_exit_code(summary: dict) -> int:
     """0: reached, no violation, no contact, not interrupted (in every mode, --no-cbf too);
     3: a service failed past its restart budget (or the run stalled); 1: anything else."""

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from common.config import ProcessSpec, Scenario, Stack
+from common.messages import Event
 from common.metrics import RunMetrics, tick_stats
 from common.node import ENV_RT_PRIORITY, CpuLatency, set_rt_priority
 from common.scene_check import target_problems
@@ -40,6 +41,7 @@ STOP_GRACE_S = 5.0
 # its CPU 3.4 -> 2.5 s of a 21 s run. The books are decided from message content, so
 # batching changes no result; a run's end is noticed at most one period late.
 SUPERVISE_PERIOD_S = 0.02
+HALT_WAIT_S = 3.0  # how long a halted run waits for the world's end event
 
 BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -113,7 +115,8 @@ class Supervisor:
                 if spec.per_robot:
                     argv += ["--robot", str(i)]
                 if spec.name == "world":
-                    argv += ["--wait-for", ",".join(participants), "--ready-timeout", str(stack.readiness_timeout)]
+                    argv += ["--wait-for", ",".join(participants), "--ready-timeout", str(stack.readiness_timeout),
+                             "--hold", repr(stack.hold_reached_s)]
                 self.children.append(Child(spec, name, argv, run_dir / "logs" / f"{name}.log"))
         self.env = {**os.environ, "FLEXFORM_ZENOH_CONNECT": f"tcp/{host}:{self.port}",
                     "FLEXFORM_ZENOH_PROFILE": stack.zenoh_profile, "FLEXFORM_RUN_DIR": str(run_dir),
@@ -127,6 +130,7 @@ class Supervisor:
             self.env["FLEXFORM_FAULTS"] = str(Path(faults).resolve())
         self.interrupted = False
         self.failed: str | None = None
+        self.events = None  # the supervisor/events publisher while the bus is open
 
     def say(self, msg: str) -> None:
         self.log.write(f"{time.strftime('%H:%M:%S')} service=supervisor {msg}\n")
@@ -134,8 +138,8 @@ class Supervisor:
     # ------------------------------------------------------------------ run
 
     def run(self) -> int:
-        from common.bus import Bus
-        from common.messages import ControllerStatus, Event, Truth
+        from common.bus import Bus, write_ledger
+        from common.messages import ControllerStatus, Truth
 
         prev = signal.signal(signal.SIGINT, self._on_sigint)
         signal.signal(signal.SIGTERM, self._on_sigint)
@@ -150,6 +154,7 @@ class Supervisor:
                 bus.subscribe(T.truth(), Truth, n_robots=self.sc.n)
                 bus.subscribe(T.status(), ControllerStatus)
                 bus.subscribe(T.events(), Event)
+                self.events = bus.publisher(T.supervisor_events(), Event)
                 alive = bus.watch_alive("*")
                 bus.announce()
                 self.say(f"event=start pid={os.getpid()} port={self.port} ns={self.ns} "
@@ -167,11 +172,13 @@ class Supervisor:
                     time.sleep(SUPERVISE_PERIOD_S)
                     for _, m in bus.poll():
                         book.take(m)
-                    self._watch_children()
+                    self._watch_children(book)
                     self._watch_progress(book)
                     if time.monotonic() - last_line > 0.5:
                         last_line = time.monotonic()
                         self._status_line(book)
+                if not book.over:  # Ctrl-C, a failed service, a stall: the world ends the run
+                    self._halt(bus, book)
                 # Messages of ticks up to the end may still be in flight: drain briefly.
                 drain = time.monotonic() + 0.3
                 while time.monotonic() < drain:
@@ -181,6 +188,7 @@ class Supervisor:
                     sys.stderr.write("\n")
                 code = EXIT_SERVICE_FAILED if self.failed else None
                 self.stop_all()
+                write_ledger(self.run_dir, "supervisor", bus.published())
                 return self._finish(book, wall0, code)
         finally:
             self.stop_all()
@@ -190,6 +198,25 @@ class Supervisor:
 
     def _on_sigint(self, signum, frame) -> None:
         self.interrupted = True
+
+    def _event(self, book: Books, kind: str, detail: str) -> None:
+        """An event of the supervisor's (supervisor/events): in the recording and the viewer."""
+        if self.events is not None:
+            self.events.put(Event(tick=max(book.last_tick, 0), t=max(book.t, 0.0), kind=kind, detail=detail))
+
+    def _halt(self, bus, book: Books) -> None:
+        """Ask the world to end the run now and wait (up to HALT_WAIT_S) for its end event, so
+        the run has one end also when it is cut short; a world that is gone ends it where it was."""
+        why = "interrupted (Ctrl-C)" if self.interrupted else f"{self.failed} failed"
+        self._event(book, "halt", why)
+        self.say(f"event=halt why={why!r} tick={book.last_tick}")
+        deadline = time.monotonic() + HALT_WAIT_S
+        while not book.over and time.monotonic() < deadline and any(
+                c.running for c in self.children if c.spec.name == "world"):
+            for _, m in bus.recv(timeout=0.05):
+                book.take(m)
+        if not book.over:
+            book.end_at_last_truth("the world did not end the run")
 
     def _start_all(self, alive) -> bool:
         for c in self.children:
@@ -233,7 +260,7 @@ class Supervisor:
                     pass
         time.sleep(0.3)
 
-    def _watch_children(self) -> None:
+    def _watch_children(self, book: Books) -> None:
         now = time.monotonic()
         for c in self.children:
             if c.running:
@@ -244,11 +271,14 @@ class Supervisor:
                     sched = c.start(self.env)
                     self.say(f"event=restart service={c.name} pid={c.proc.pid} restarts={c.restarts} "
                              f"sched={sched!r}")
+                    self._event(book, "restart", f"{c.name} restarted as pid {c.proc.pid} "
+                                                 f"(restart {c.restarts} of {c.spec.max_restarts})")
                 continue
             code = c.proc.poll()
             spec = c.spec
             want = spec.restart == "always" or (spec.restart == "on-failure" and code != 0)
             self.say(f"event=exit service={c.name} pid={c.proc.pid} code={code}")
+            self._event(book, "exit", f"{c.name} pid {c.proc.pid} exited with code {code}")
             if spec.required or (want and c.restarts >= spec.max_restarts):
                 self.failed = c.name
                 sys.stderr.write(f"\nflexform: {c.name} exited (code {code}) "
@@ -300,6 +330,7 @@ class Supervisor:
         run_wall = book.wall_span()
         s["stack"]["wall_s"] = round(wall, 3)
         s["stack"]["realtime_factor"] = round(book.t / run_wall, 3) if run_wall > 0 else None
+        s["recording"] = self._recording_account()
         (self.run_dir / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
         if code is None:
             code = run_exit_code(s)
@@ -307,13 +338,41 @@ class Supervisor:
         return code
 
 
+    def _recording_account(self) -> dict | None:
+        """What the recording holds against what every process published (services.recorder.
+        ledger), with how late the recorder got its messages; None when nothing recorded."""
+        from services.recorder.core import segments
+        from services.recorder.ledger import account, read_ledgers, recorded_counts
+
+        if not any(c.spec.name == "recorder" for c in self.children):
+            return None
+        try:
+            files = segments(self.run_dir)
+        except FileNotFoundError:
+            files = []
+        processes = [(c.name, pid) for c in self.children for pid in c.pids] + [("supervisor", os.getpid())]
+        out = account(read_ledgers(self.run_dir), recorded_counts(files), processes)
+        rec = read_stats(self.run_dir).get("recorder", {})
+        out.update(segments=len(files), arrival_lag_ms=rec.get("arrival_lag_ms"),
+                   queue_lag_ms=rec.get("queue_lag_ms"), most_queued=rec.get("most_queued"))
+        return out
+
+
 class Books:
-    """The run's bookkeeping from ground truth (world/truth) and controller/status."""
+    """The run's bookkeeping from ground truth (world/truth) and controller/status.
+
+    The run's end is the world's: its world/events "end" names the last tick it published
+    (common.verdict.HoldRule on the statuses, t_max, or the supervisor's halt), and the books
+    take nothing after it. ``world_ends=False`` is for recordings made before the world ended
+    runs: then the books' own hold rule and t_max decide the end, as they used to.
+    """
 
     BATCH = 256  # truth ticks kept before they go into the metrics (one numpy pass for all)
 
-    def __init__(self, sc: Scenario, hold_s: float):
+    def __init__(self, sc: Scenario, hold_s: float, world_ends: bool = True):
         self.sc, self.hold = sc, hold_s
+        self.world_ends = world_ends
+        self.end_why: str | None = None
         self._metrics = RunMetrics(sc)
         self._truths: list = []  # taken, not yet in the metrics
         self.radii = np.array([o.radius for o in sc.obstacles])
@@ -420,8 +479,8 @@ class Books:
             if len(self._truths) >= self.BATCH:
                 self._flush()
             self.max_strain = max(self.max_strain, m.max_strain)
-            if self.end_tick is None and m.t >= self.sc.t_max - 1e-9:
-                self.end_tick = m.tick
+            if not self.world_ends and self.end_tick is None and m.t >= self.sc.t_max - 1e-9:
+                self.end_tick, self.end_why = m.tick, "t_max reached"
         elif isinstance(m, ControllerStatus):
             self.last_status = m
             self.statuses += 1
@@ -438,11 +497,17 @@ class Books:
             else:
                 self.t_reached = None
             # decided from message content alone, so a lockstep run ends on the same tick every time
-            if self.end_tick is None and held(m.t, self.t_reached, self.hold):
-                self.end_tick = m.tick
-        elif isinstance(m, Event) and m.kind == "done":
+            if not self.world_ends and self.end_tick is None and held(m.t, self.t_reached, self.hold):
+                self.end_tick, self.end_why = m.tick, "target reached and held"
+        elif isinstance(m, Event) and m.kind in ("end", "done"):  # "done": recordings before "end"
             self.done = True
-            self.end_tick = m.tick if self.end_tick is None else self.end_tick
+            if self.end_tick is None:
+                self.end_tick, self.end_why = m.tick, m.detail
+
+    def end_at_last_truth(self, why: str) -> None:
+        """The run ends where the books are (the world is gone or did not answer a halt)."""
+        if self.end_tick is None:
+            self.end_tick, self.end_why = max(self.last_tick, 0), why
 
     def wall_span(self) -> float:
         return (self.last_wall - self.first_wall) if self.first_wall else 0.0
@@ -522,6 +587,8 @@ class Books:
             "target_feasible": not target,
             "target_problems": target,
             "t_end": round(self.t, 4),
+            "end_tick": self.end_tick if self.end_tick is not None else self.last_tick,
+            "end_why": self.end_why,
             "final": {"gamma": st.gamma, "e_s": st.e_s, "e_theta": st.e_theta, "e_g": st.e_g_norm,
                       "P": self.final_P} if st else None,
             **self.metrics.safety(),

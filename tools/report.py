@@ -22,7 +22,7 @@ from pathlib import Path
 from common.config import ConfigError, Scenario, load_scenario, parse_scenario
 from common.messages import ControllerStatus, Event, Message, MessageError, Sheet, Target, Truth
 
-EXIT_OK, EXIT_BAD_INPUT = 0, 2
+EXIT_OK, EXIT_DISAGREE, EXIT_BAD_INPUT = 0, 1, 2
 WANTED = (Truth, ControllerStatus, Event, Sheet, Target)
 RANK = {Truth: 0, ControllerStatus: 1, Event: 2, Sheet: 3, Target: 4}  # order within a tick
 
@@ -101,7 +101,9 @@ def run_metrics(run: RunData) -> dict:
     """The summary.json safety/convergence fields, from the recorded messages alone."""
     from deploy.supervisor import Books
 
-    book = Books(run.scenario, run.hold_s)
+    # the run ends where the world said it did; a recording from before the world ended runs
+    # (no "end" event) is judged by the books' own hold rule and t_max, as it was then
+    book = Books(run.scenario, run.hold_s, world_ends=any(e.kind == "end" for e in run.events))
     for m in sorted([*run.truth, *run.status, *run.events], key=lambda m: (m.tick, RANK[type(m)], m.seq)):
         book.take(m)  # Books takes each truth tick once and ignores what comes after the end tick
     return {
@@ -110,6 +112,70 @@ def run_metrics(run: RunData) -> dict:
         "seed": run.scenario.seed,
         **book.outcome(),
     }
+
+
+def clip_to_end(run: RunData, end_tick: int) -> None:
+    """Drop what a recording holds after the run's end (older recordings: the stack ticked on
+    while it was stopped), so every figure covers the run and only the run."""
+    for name in ("truth", "status", "events", "sheets"):
+        setattr(run, name, [m for m in getattr(run, name) if m.tick <= end_tick])
+
+
+def _normal(v):
+    """A value as summary.json holds it (tuples are lists, keys are strings)."""
+    return json.loads(json.dumps(v))
+
+
+def disagreements(summary: dict, metrics: dict, fields: list[str]) -> list[str]:
+    """Each field on which summary.json and the recording's metrics differ, as a line."""
+    out = []
+    for k in fields:
+        a, b = _normal(summary.get(k)), _normal(metrics.get(k))
+        if isinstance(a, dict) and isinstance(b, dict):  # what the recording cannot know (a
+            a = {kk: v for kk, v in a.items() if kk in b}  # node's own counters) is not compared
+        if a != b:
+            out.append(f"{k}: summary.json {json.dumps(a)[:300]} / recording {json.dumps(b)[:300]}")
+    return out
+
+
+def recording_account(run_dir: Path) -> dict | None:
+    """The run folder's account recomputed (ledgers against the segments); None without ledgers."""
+    from services.recorder.core import segments
+    from services.recorder.ledger import account, read_ledgers, recorded_counts
+
+    ledgers = read_ledgers(run_dir)
+    if not ledgers:
+        return None
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        services = summary["stack"]["services"]
+        processes = [(name, pid) for name, v in services.items() for pid in v.get("pids", [])]
+        processes += [(d["service"], d["pid"]) for d in ledgers if d["service"] == "supervisor"]
+    except (OSError, ValueError, KeyError, TypeError):
+        processes = [(d["service"], d["pid"]) for d in ledgers]
+    return account(ledgers, recorded_counts(segments(run_dir)), processes)
+
+
+ACCOUNT_FIELDS = ("complete", "published", "recorded", "missing", "surplus", "unchecked", "no_ledger")
+
+
+def check_agreement(src: Path, metrics: dict) -> tuple[list[str], int] | None:
+    """(disagreements, fields compared) with the run folder's summary.json; None if it has none."""
+    try:
+        summary = json.loads((src / "summary.json").read_text()) if src.is_dir() else None
+    except (OSError, ValueError):
+        summary = None
+    if summary is None:
+        return None
+    fields = [k for k in metrics if k in summary and k not in ("mode",)]
+    lines = disagreements(summary, metrics, fields)
+    acc = recording_account(src)
+    if acc is not None and summary.get("recording"):
+        got = {k: acc[k] for k in ACCOUNT_FIELDS}
+        want = {k: summary["recording"].get(k) for k in ACCOUNT_FIELDS}
+        lines += [f"recording.{line}" for line in disagreements(want, got, list(ACCOUNT_FIELDS))]
+        fields += [f"recording.{k}" for k in ACCOUNT_FIELDS]
+    return lines, len(fields)
 
 
 def recording_info(run: RunData) -> dict:
@@ -135,9 +201,15 @@ def cmd_report(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else default_out(src)
     out.mkdir(parents=True, exist_ok=True)
     metrics = run_metrics(run)
+    clip_to_end(run, metrics["end_tick"])
+    agreement = check_agreement(src, metrics)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     (out / "recording.json").write_text(json.dumps(recording_info(run), indent=2) + "\n")
     written = [out / "metrics.json", out / "recording.json"]
+    if agreement is not None:
+        (out / "agreement.json").write_text(json.dumps({"fields": agreement[1], "disagree": agreement[0]},
+                                                       indent=2) + "\n")
+        written.append(out / "agreement.json")
     if not args.no_figures:
         from tools.report_figures import write_figures
 
@@ -150,7 +222,17 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"note: {len(run.truncated)} segment(s) cut short (crash): read up to their last flushed chunk")
     for f in written:
         print(f"wrote {f}")
-    return EXIT_OK
+    if agreement is None:
+        print("summary.json: none beside the recording, nothing to compare")
+        return EXIT_OK
+    lines, n = agreement
+    if not lines:
+        print(f"summary.json: agrees on all {n} fields")
+        return EXIT_OK
+    print(f"summary.json: DISAGREES on {len(lines)} of {n} fields:")
+    for line in lines:
+        print(f"  {line}")
+    return EXIT_DISAGREE
 
 
 def register(subparsers) -> None:

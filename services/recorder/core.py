@@ -30,6 +30,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from common.messages import MESSAGE_TYPES, Message, MessageError, decode, schema, type_for_key
+from common.node import Histogram
 
 META_RUN = "flexform"  # metadata record: scenario, stack, seed, versions, commit
 META_SEQ = "flexform.seq"  # metadata record written at finish: per-channel counts and gaps
@@ -121,6 +122,8 @@ class RecorderCore:
         self._schemas: dict[str, int] = {}
         self.written = 0
         self.finished = False
+        # how late payloads reach the recorder: receive time (log_time) - publish stamp, ms
+        self.arrival_lag = Histogram(bin_ms=0.5, top_ms=10_000.0)
         if metadata is not None:
             self.writer.add_metadata(META_RUN, metadata)
 
@@ -152,6 +155,7 @@ class RecorderCore:
             self.last_reason[key] = e.reason
             return False
         self.writer.add_message(cid, log_time_ns, data, msg.stamp_ns, msg.seq)
+        self.arrival_lag.add((log_time_ns - msg.stamp_ns) * 1e-6)
         self.books[key].observe(msg.seq)
         self.written += 1
         return True
@@ -165,7 +169,7 @@ class RecorderCore:
         return {"written": self.written, "channels": books,
                 "gaps": sum(b.gaps for b in self.books.values()),
                 "missing": sum(b.missing for b in self.books.values()),
-                "rejected": dict(self.rejected)}
+                "rejected": dict(self.rejected), "arrival_lag_ms": self.arrival_lag.summary()}
 
     def finish(self, extra: dict[str, str] | None = None) -> dict:
         """Write the seq accounting record and the summary/index; returns the accounting."""

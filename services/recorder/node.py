@@ -22,7 +22,7 @@ from pathlib import Path
 
 from common.bus import Bus
 from common.config import resolve_scenario_path
-from common.node import ENV_RUN_DIR, StatsFile, load_or_exit, node_parser, setup_logging
+from common.node import ENV_RUN_DIR, Histogram, StatsFile, load_or_exit, node_parser, setup_logging
 from services.recorder.core import CHUNK_SIZE, RecorderCore, open_next_segment
 
 SERVICE = "recorder"
@@ -111,17 +111,24 @@ def main(argv: list[str] | None = None) -> int:
         # Zenoh's thread: stamp, copy, queue. No decoding, no Zenoh calls (DESIGN: never in a callback).
         inbox.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
+    queue_lag = Histogram(bin_ms=0.5, top_ms=10_000.0)  # arrival -> written, ms
+    most_queued = 0
+
     def drain() -> int:
-        n = 0
+        nonlocal most_queued
+        most_queued = max(most_queued, len(inbox))
+        n, now = 0, time.time_ns()
         while inbox:
             key, data, t_ns = inbox.popleft()
             core.add(key, data, t_ns)
+            queue_lag.add((now - t_ns) * 1e-6)
             n += 1
         return n
 
     def stats_data() -> dict:
         rep = core.seq_report()
-        return {"service": SERVICE, "file": str(path), "segment": segment, **rep, "backlog": len(inbox)}
+        return {"service": SERVICE, "file": str(path), "segment": segment, **rep, "backlog": len(inbox),
+                "most_queued": most_queued, "queue_lag_ms": queue_lag.summary()}
 
     with Bus(SERVICE, args.ns) as bus:
         bus.install_signal_handlers()

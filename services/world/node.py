@@ -3,10 +3,17 @@
 Lockstep tick k: publish detections(k) and odom(i, k) (what the tracker and the
 drivers wait for), then compute and publish what observers want: clock(k),
 truth(k), the sheet every n ticks, events; wait until every live driver's
-actuation(k) has crossed Zenoh (or its token is gone, or the wall deadline
-passed: that robot brakes, its onboard watchdog); step the physics. Realtime:
-step on the wall clock with the newest actuation of each robot, braking robots
-whose actuation is stale.
+actuation(k) and the live controller's status(k) have crossed Zenoh (or the token
+is gone, or the wall deadline passed: that robot brakes, its onboard watchdog);
+step the physics. Realtime: step on the wall clock with the newest actuation of
+each robot, braking robots whose actuation is stale.
+
+The world ends the run, once: on the status that holds the target (common.verdict.
+HoldRule, the supervisor's rule), at t_max, or on the supervisor's halt request
+(supervisor/events, kind "halt": Ctrl-C, a failed service, a stall). It publishes
+world/events kind "end" with the last tick it published and then ticks no more,
+so nothing in the run carries a later tick; it idles until it is stopped. In
+lockstep the end tick is decided by message content alone (the same every run).
 """
 
 from __future__ import annotations
@@ -18,7 +25,17 @@ import numpy as np
 
 from common.braking import ONBOARD_WATCHDOG_PERIODS
 from common.bus import Bus
-from common.messages import Actuation, Clock, Detection, Detections, Event, Odom, Sheet, Truth
+from common.messages import (
+    Actuation,
+    Clock,
+    ControllerStatus,
+    Detection,
+    Detections,
+    Event,
+    Odom,
+    Sheet,
+    Truth,
+)
 from common.node import (
     Histogram,
     Hops,
@@ -28,6 +45,7 @@ from common.node import (
     node_parser,
     setup_logging,
 )
+from common.verdict import HoldRule
 from services.world.core import World
 
 SERVICE = "world"
@@ -52,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     p = node_parser(SERVICE)
     p.add_argument("--wait-for", default="", help="comma-separated services to wait for before tick 0")
     p.add_argument("--settle", type=float, default=1.0, help="s to let the Zenoh mesh settle before tick 0")
+    p.add_argument("--hold", type=float, default=1.0,
+                   help="sim s the target must stay reached before the run ends (the stack's hold_reached_s)")
     args = p.parse_args(argv)
     log = setup_logging(SERVICE)
     sc = load_or_exit(args, SERVICE)
@@ -80,8 +100,11 @@ def main(argv: list[str] | None = None) -> int:
         # Zenoh's channel. Realtime: the wall clock is, and a bus timeout on a waker comes from
         # its alarm thread (tick start jitter p50 / p99 0.51-0.60 / 0.63-1.82 ms in 5 runs, vs
         # 0.47-0.49 / 0.67-0.77 with a timed wait), so the actuations take the callback path.
-        act_sub = bus.subscribe(T.actuation(), Actuation, n_robots=n, wake=not args.realtime)
+        bus.subscribe(T.actuation(), Actuation, n_robots=n, wake=not args.realtime)
+        bus.subscribe(T.status(), ControllerStatus)  # the world ends the run (hold rule) ...
+        bus.subscribe(T.supervisor_events(), Event)  # ... or on the supervisor's halt
         alive = bus.watch_alive("driver-*")
+        controller = bus.watch_alive("controller")
         bus.announce()
         log.info("event=start pid=%d mode=%s n=%d dt=%g", os.getpid(),
                  "realtime" if args.realtime else "lockstep", n, dt)
@@ -106,20 +129,35 @@ def main(argv: list[str] | None = None) -> int:
         late_ticks = 0  # realtime: ticks that started more than half a period late
         lateness = Histogram()  # realtime: how late each tick's loop started, ms
         t_wall0 = time.monotonic()
+        status_key = T.status()
+        hold = HoldRule(args.hold)
+        end_why: str | None = None  # why the run is over, once it is
 
         hops = Hops()
 
         def take(deliveries):
+            """Actuations into U; statuses through the hold rule, in tick order; a halt request."""
+            nonlocal end_why
             for _, m in deliveries:
-                hops.add("driver->world", m.stamp_ns)
-                if m.tick >= got_tick[m.robot]:
-                    got_tick[m.robot], U[:, m.robot], got_at[m.robot] = m.tick, m.u, time.monotonic()
+                if isinstance(m, Actuation):
+                    hops.add("driver->world", m.stamp_ns)
+                    if m.tick >= got_tick[m.robot]:
+                        got_tick[m.robot], U[:, m.robot], got_at[m.robot] = m.tick, m.u, time.monotonic()
+                elif isinstance(m, ControllerStatus):
+                    if hold.take(m.t, m.reached) and end_why is None:
+                        end_why = f"target reached at t={hold.t_reached:.4g} s and held {args.hold:g} s"
+                elif isinstance(m, Event) and m.kind == "halt" and end_why is None:
+                    end_why = f"halted by the supervisor: {m.detail}"
 
+        last_sent: tuple[int, float] | None = None  # (tick, t) of the last tick published
         while not bus.stopping:
             k, t = world.tick, world.t
-            if t > sc.t_max + 1e-9:  # the run is over: say so once, then idle until stopped
-                pub_event.put(Event(tick=k, t=t, kind="done", detail="t_max reached"))
-                log.info("event=done tick=%d t=%.3f", k, t)
+            if t > sc.t_max + 1e-9 and end_why is None:
+                end_why = f"t_max={sc.t_max:g} s reached"
+            if end_why is not None:  # the run is over: say so once, then idle until stopped
+                end_k, end_t = last_sent or (k, t)
+                pub_event.put(Event(tick=end_k, t=end_t, kind="end", detail=end_why))
+                log.info("event=end tick=%d t=%.3f why=%s", end_k, end_t, end_why)
                 while not bus.stopping:
                     bus.recv(timeout=0.2)
                 break
@@ -132,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             # only drivers up when odom(k) goes out can answer it (a driver's token follows its
             # odom subscription): one restarted mid-tick misses odom(k), and waiting for its
             # actuation(k) would stall a lockstep run for the whole deadline
-            sent_to = alive.alive
+            sent_to, ctrl_up = alive.alive, "controller" in controller.alive
             for i in range(n):
                 pub_odom[i].put(Odom(tick=k, t=t, robot=i, p=P[:, i].tolist(), v=Pdot[:, i].tolist()))
             tr = world.ground_truth()
@@ -145,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
                                     springs=springs))
             if tr.contact:
                 pub_event.put(Event(tick=k, t=t, kind="contact", detail=str(tr.counts)))
+            last_sent = (k, t)
             stats.write(snapshot)  # the counters up to the last step, as before this tick's wait
             if args.realtime:
                 late = time.monotonic() - (t_wall0 + k * dt)
@@ -152,18 +191,20 @@ def main(argv: list[str] | None = None) -> int:
                 lateness.add(late * 1e3)
                 deadline = t_wall0 + (k + 1) * dt
                 while not bus.stopping and (left := deadline - time.monotonic()) > 0:
-                    take(act_sub.recv(timeout=left))
-                take(act_sub.poll())
+                    take(bus.recv(timeout=left))
+                take(bus.poll())
                 present = (time.monotonic() - got_at) < ONBOARD_WATCHDOG_PERIODS * dt
             else:
                 deadline = time.monotonic() + args.deadline
                 while not bus.stopping:
-                    take(act_sub.poll())
+                    take(bus.poll())
                     # wait for the drivers whose actuation(k) has not crossed and that are alive
                     waiting = [name for key, name in drivers if last_tick.get(key, -1) < k and name in sent_to]
-                    if not waiting or time.monotonic() > deadline or alive.alive.isdisjoint(waiting):
+                    status_due = ctrl_up and last_tick.get(status_key, -1) < k and "controller" in controller.alive
+                    if time.monotonic() > deadline or ((not waiting or alive.alive.isdisjoint(waiting))
+                                                       and not status_due):
                         break
-                    take(act_sub.recv(timeout=min(0.05, max(deadline - time.monotonic(), 0.0))))
+                    take(bus.recv(timeout=min(0.05, max(deadline - time.monotonic(), 0.0))))
                 present = got_tick >= k
             absent = n - int(np.count_nonzero(present))
             if absent and not args.realtime:  # a lockstep run is no longer reproducible from its seed
@@ -172,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
                             np.flatnonzero(~present).tolist(),
                             [i for i, (_, name) in enumerate(drivers) if name in live])
             absent_ticks += absent
+            if end_why is not None:
+                continue  # tick k was the last: no step, nothing of tick k + 1
             world.advance(U.copy(), present)
         stats.write(snapshot, force=True)
         log.info("event=stop tick=%d t=%.3f absent_robot_ticks=%d", world.tick, world.t, absent_ticks)

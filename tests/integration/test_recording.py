@@ -22,6 +22,7 @@ from services.recorder.core import (
     META_RUN,
     META_SEQ,
     ReadStats,
+    decode_recorded,
     read_messages,
     read_metadata,
     segments,
@@ -101,8 +102,8 @@ def test_recording_has_every_key_all_messages_and_valid_payloads(recorded):
             seqs[ch.topic].append(m.sequence)
     wanted = per_tick_keys("t-rec", 4)
     assert wanted <= topics, wanted - topics
-    if "event=done" in (run / "logs" / "world.log").read_text():
-        assert Topics("t-rec").events() in topics
+    assert "event=end" in (run / "logs" / "world.log").read_text()  # the world ended the run, said so
+    assert Topics("t-rec").events() in topics
     # Every publisher's seq runs 0, 1, ... n-1 without a hole: the recorder got all it sent.
     for topic, got in seqs.items():
         if topic.endswith(BEST_EFFORT):
@@ -125,9 +126,15 @@ def test_recording_has_every_key_all_messages_and_valid_payloads(recorded):
     assert (run_meta["seed"], run_meta["mode"], run_meta["ns"]) == ("1", "lockstep", "t-rec")
     assert set(json.loads(run_meta["versions"])) >= {"eclipse-zenoh", "mcap", "msgspec", "numpy", "cvxpy", "pymunk"}
     assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?|unknown", run_meta["git_commit"])
-    # The report recomputes summary.json's fields from the recording alone.
+    # One end: nothing in the recording after the end tick; every message published is in it.
+    assert max(decode_recorded(r).tick for r in read_messages(run)) == s["end_tick"] == 300
+    assert s["recording"]["complete"] and s["recording"]["missing"] == {}
+    assert s["recording"]["recorded"] == sum(len(v) for v in seqs.values())
+    # The report recomputes summary.json's fields from the recording alone, and agrees.
     m = report(run, run / "report", figures=True)
     assert {k: m[k] for k in SUMMARY_FIELDS} == {k: s[k] for k in SUMMARY_FIELDS}
+    agreement = json.loads((run / "report" / "agreement.json").read_text())
+    assert agreement["disagree"] == [] and agreement["fields"] > len(SUMMARY_FIELDS)
     for name in ("trajectories", "snapshots", "errors", "distances", "qp_time"):
         png = run / "report" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000, name
@@ -241,3 +248,59 @@ def test_kill_9_of_the_recorder_loses_at_most_a_second(tmp_path):
             assert late == list(range(late[0], late[0] + len(late))), k
     meta = [(seg, d["segment"]) for seg, name, d in read_metadata(run) if name == META_RUN]
     assert meta == [(0, "0"), (1, "1")]
+
+
+def test_a_busy_machine_and_a_recorder_paused_3_s_lose_nothing_silently(tmp_path):
+    """One core busy with another process for the whole run, and the recorder stopped
+    (SIGSTOP) for 3 s mid-run: the summary's account says exactly what the recording lacks,
+    per key and tail included (here: nothing), nothing carries a tick after the end, and the
+    report agrees with the summary."""
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        up, sc, stack = run_with_recorder(tmp_path, 10.0, "t-rec-busy")
+        run = tmp_path / "run"
+        try:
+            up.wait_log(r"event=ready service=controller", 90)
+            stats = run / "stats" / "recorder.json"
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:  # well into the run
+                if stats.exists() and json.loads(stats.read_text()).get("written", 0) > 3000:
+                    break
+                time.sleep(0.05)
+            victim = up.pid("recorder")
+            os.kill(victim, signal.SIGSTOP)
+            try:
+                time.sleep(3.0)
+            finally:
+                os.kill(victim, signal.SIGCONT)
+            rc, s = up.wait(240)
+        finally:
+            up.close()
+    finally:
+        hog.kill()
+        hog.wait()
+    acc = s["recording"]
+    print("recording account:", {k: acc[k] for k in ("complete", "published", "recorded", "missing",
+                                                     "arrival_lag_ms", "queue_lag_ms", "most_queued")})
+    assert s["t_end"] == pytest.approx(10.0) and not s["interrupted"]  # (not reached by 10 s: rc 1)
+    assert acc["no_ledger"] == [] and acc["unchecked"] == {} and acc["surplus"] == {}
+    assert acc["arrival_lag_ms"]["max"] > 2000  # the pause is seen: messages waited for the recorder
+    # The account, checked against the files and the publishers' own ledgers independently.
+    seqs: dict[str, list[int]] = defaultdict(list)
+    top = -1
+    for r in read_messages(run):
+        seqs[r.topic].append(r.sequence)
+        top = max(top, decode_recorded(r).tick)
+    published: dict[str, int] = defaultdict(int)
+    for f in (run / "published").glob("*.json"):
+        for k, n in json.loads(f.read_text())["published"].items():
+            published[k] += n
+    lost = {k: n - len(seqs.get(k, [])) for k, n in published.items() if n > len(seqs.get(k, []))}
+    assert acc["missing"] == lost
+    assert acc["complete"] == (not lost)
+    for k, got in seqs.items():
+        if k not in lost:
+            assert got == list(range(published[k])), k  # complete: every seq, in order
+    assert top <= s["end_tick"]
+    report(run, run / "report")
+    assert json.loads((run / "report" / "agreement.json").read_text())["disagree"] == []

@@ -69,10 +69,10 @@ def test_no_policy_or_no_match_delivers_now_and_counts_nothing():
 
 def test_protected_keys_are_never_faulted_and_cannot_be_targeted():
     lay = FaultLayer([make_policy("**", {"drop": 1.0})], seed=1)
-    for key in ("world/truth", "world/events", "admin/faults"):
+    for key in ("world/truth", "world/events", "admin/faults", "controller/status", "supervisor/events"):
         assert lay.decide(key, msg(1), 1, True) == [(1, msg(1))]
     assert lay.decide("world/clock", msg(1), 1, True) == []
-    for key in ("world/truth", "admin/faults", "world/events"):
+    for key in ("world/truth", "admin/faults", "world/events", "controller/status", "supervisor/events"):
         with pytest.raises(ConfigError, match="never faulted"):
             check_key(key)
 

@@ -8,8 +8,8 @@ import json
 import pytest
 
 from common.config import SCENARIO_DIR, load_scenario
-from common.messages import ControllerStatus, Truth
-from common.verdict import held, run_exit_code
+from common.messages import ControllerStatus, Event, Truth
+from common.verdict import HoldRule, held, run_exit_code
 from deploy.supervisor import Books
 from tools.cli import main
 
@@ -38,15 +38,30 @@ def test_hold_compared_with_a_float_tolerance():
 
 @pytest.mark.parametrize("t_last, expect", [(32.26, True), (32.259, False)])
 def test_books_outcome_reached_agrees_with_the_end_of_the_run(t_last, expect):
-    book = Books(load_scenario("paper-s1"), 1.0)
     ticks = [(3125, 31.25, False), (3126, 31.26, True), (3200, 32.0, True), (3226, t_last, True)]
-    for tick, t, reached in ticks:
-        book.take(truth(tick, t))
-        book.take(status(tick, t, reached))
+    rule = HoldRule(1.0)  # the world's: it ends the run on the status that holds the target
+    assert [rule.take(t, r) for _, t, r in ticks][-1] is expect
+    for world_ends in (True, False):
+        book = Books(load_scenario("paper-s1"), 1.0, world_ends=world_ends)
+        for tick, t, reached in ticks:
+            book.take(truth(tick, t))
+            book.take(status(tick, t, reached))
+        if world_ends and expect:  # the world says so on the tick the rule held
+            book.take(Event(tick=3226, t=t_last, stamp_ns=1, seq=0, kind="end", detail="held"))
+        out = book.outcome()
+        assert book.over is expect  # the run ended on the hold (the world's end, or the books' own) ...
+        assert out["reached"] is expect  # ... and outcome() calls that run reached
+        assert out["t_reached"] == 31.26
+        assert out["end_tick"] == 3226
+
+
+def test_books_take_nothing_after_the_worlds_end():
+    book = Books(load_scenario("paper-s1"), 1.0)
+    book.take(truth(10, 0.1))
+    book.take(Event(tick=10, t=0.1, stamp_ns=1, seq=0, kind="end", detail="halted by the supervisor: x"))
+    book.take(truth(11, 0.11))
     out = book.outcome()
-    assert book.over is expect  # take() ended the run on the hold ...
-    assert out["reached"] is expect  # ... and outcome() calls that run reached
-    assert out["t_reached"] == 31.26
+    assert (out["t_end"], out["end_tick"], out["end_why"]) == (0.1, 10, "halted by the supervisor: x")
 
 
 @pytest.mark.parametrize("change, code", [
