@@ -92,6 +92,15 @@ class Up:
                 os.kill(pid, signal.SIGKILL)
 
 
+def report_agreement(run_dir: Path) -> dict:
+    """`flexform report --no-figures` on a run folder: its agreement.json (fields, disagree)."""
+    out = run_dir / "report"
+    r = subprocess.run([sys.executable, "-m", "tools.report", str(run_dir), "--out", str(out), "--no-figures"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode in (0, 1), r.stdout + r.stderr  # 1: it disagrees (said in agreement.json)
+    return json.loads((out / "agreement.json").read_text())
+
+
 def alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

@@ -20,7 +20,7 @@ import pytest
 from common.bus import Bus
 from common.messages import Truth
 
-from .stack_util import ROOT, Up, run_up, scenario_variant
+from .stack_util import ROOT, Up, report_agreement, run_up, scenario_variant
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -77,6 +77,10 @@ def test_same_faulty_run_twice_same_seed_identical_summaries(tmp_path):
     assert not diff, "\n".join(diff[:20])
     assert a["faults"]["per_key"] != c["faults"]["per_key"]  # the seed decides the faults
     assert not any(a["contacts"].values())
+    # faults drop on the receive side: the recorder still has every message, and the report
+    # recomputes the same verdict from them
+    assert a["recording"]["complete"], a["recording"]
+    assert report_agreement(tmp_path / "r0")["disagree"] == []
 
 
 def test_command_outage_brakes_the_robots_then_the_run_recovers(tmp_path):

@@ -23,6 +23,7 @@ from .stack_util import (
     alive,
     braking_stretches,
     check_braking,
+    report_agreement,
     run_up,
     scenario_variant,
 )
@@ -45,10 +46,10 @@ def test_paper_s1_through_the_stack(tmp_path):
     assert set(s["stack"]["services"]) == set(services)
     assert s["stack"]["restarts"] == 0 and s["stack"]["rejected"] == 0
     # the control chain under SCHED_RR 10 where the OS allows it (else a stated refusal), the
-    # recorder at normal priority
+    # recorder under it at 1 (nothing at normal priority can starve it)
     for name, svc in s["stack"]["services"].items():
-        want = "normal" if name == "recorder" else "rr:10"
-        assert svc["sched"] == want or (want != "normal" and svc["sched"].startswith("normal (")), (name, svc)
+        want = "rr:1" if name == "recorder" else "rr:10"
+        assert svc["sched"] == want or svc["sched"].startswith("normal ("), (name, svc)
 
 
 def test_paper_s2_through_the_stack(tmp_path):
@@ -56,6 +57,8 @@ def test_paper_s2_through_the_stack(tmp_path):
     rc, s, _ = run_up("paper-s2", out=tmp_path / "run", ns="t-s2")
     assert s["reached"] and safe(s), s
     assert rc == 0
+    assert s["recording"]["complete"], s["recording"]
+    assert report_agreement(tmp_path / "run")["disagree"] == []
 
 
 def test_lockstep_is_deterministic(tmp_path):
