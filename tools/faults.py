@@ -68,7 +68,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 def send(args: argparse.Namespace) -> int:
-    from common.bus import Bus
+    from common.bus import Bus, write_ledger
     from common.messages import FaultPolicyMsg
 
     if args.faults_command == "set":
@@ -83,27 +83,37 @@ def send(args: argparse.Namespace) -> int:
         ns = ns or run_ns
         connect = connect or [f"tcp/127.0.0.1:{port}"]
     with Bus(f"faults-cli-{os.getpid()}", ns, connect=connect, fault_layer=False) as bus:
-        alive = bus.watch_alive("*")
-        pub = bus.publisher(bus.topics.faults(), FaultPolicyMsg)
-        if not pub.wait_matched(WAIT_S):
-            sys.stderr.write(f"flexform faults: no node of namespace {ns!r} is listening "
-                             f"(connect={connect or os.environ.get('FLEXFORM_ZENOH_CONNECT')})\n")
-            return EXIT_NOT_APPLIED
-        # who must confirm: every node of the run with a fault layer (it wrote its policy file
-        # at start) that is alive; liveliness history may take a moment to arrive
-        layered = {f.stem for f in (run / "faults").glob("*.json")} if run is not None else set()
-        alive.wait_for(layered or {"world"}, 3.0)
-        services = sorted(s for s in alive.alive if not s.startswith("faults-cli-")
-                          and (run is None or s in layered))
-        t0 = time.time_ns()
+        try:
+            return _send(bus, msg, run, ns, connect)
+        finally:
+            if run is not None:  # the run's recording account counts what this process sent
+                write_ledger(run, bus.service, bus.published())
+
+
+def _send(bus, msg, run: Path | None, ns: str, connect) -> int:
+    from common.messages import FaultPolicyMsg
+
+    alive = bus.watch_alive("*")
+    pub = bus.publisher(bus.topics.faults(), FaultPolicyMsg)
+    if not pub.wait_matched(WAIT_S):
+        sys.stderr.write(f"flexform faults: no node of namespace {ns!r} is listening "
+                         f"(connect={connect or os.environ.get('FLEXFORM_ZENOH_CONNECT')})\n")
+        return EXIT_NOT_APPLIED
+    # who must confirm: every node of the run with a fault layer (it wrote its policy file
+    # at start) that is alive; liveliness history may take a moment to arrive
+    layered = {f.stem for f in (run / "faults").glob("*.json")} if run is not None else set()
+    alive.wait_for(layered or {"world"}, 3.0)
+    services = sorted(s for s in alive.alive if not s.startswith("faults-cli-")
+                      and (run is None or s in layered))
+    t0 = time.time_ns()
+    pub.put(msg)
+    if run is None:
+        time.sleep(0.3)  # no way to confirm: send once more for nodes whose routes were late
         pub.put(msg)
-        if run is None:
-            time.sleep(0.3)  # no way to confirm: send once more for nodes whose routes were late
-            pub.put(msg)
-            print(f"flexform faults: sent {msg.op} {msg.key_expr}{_params(msg.params)} to ns {ns} "
-                  f"({len(services)} services alive)")
-            return EXIT_OK
-        missing = _wait_applied(run, services, t0, lambda: pub.put(msg))
+        print(f"flexform faults: sent {msg.op} {msg.key_expr}{_params(msg.params)} to ns {ns} "
+              f"({len(services)} services alive)")
+        return EXIT_OK
+    missing = _wait_applied(run, services, t0, lambda: pub.put(msg))
     if missing:
         sys.stderr.write(f"flexform faults: not confirmed by {', '.join(missing)} within {WAIT_S:g} s\n")
         return EXIT_NOT_APPLIED
