@@ -137,9 +137,42 @@ def test_at_least_fifteen_broken_files():
     assert len(SCENARIOS) + len(STACKS) + len(FAULT_FILES) >= 15
 
 
+def check(label: str, rc: int, err: str, path: Path, field: str, ns: str | None) -> list[str]:
+    lines = err.strip().splitlines()
+    out = []
+    if rc != 2 or len(lines) != 1 or str(path) not in lines[0] or f": {field}: " not in lines[0]:
+        out.append(f"{label}: rc={rc} stderr={err!r} (want {path} and {field})")
+    if ns is not None and (left := processes_with(ns)):
+        out.append(f"{label}: processes left running {left}")
+    return out
+
+
 @pytest.mark.timeout(180)
-def test_every_broken_file_is_one_line_naming_file_and_field_and_exit_2(tmp_path):
-    todo = cases(tmp_path)
+def test_every_broken_file_is_one_line_naming_file_and_field_and_exit_2(tmp_path, capsys, monkeypatch):
+    """Every case through the CLI's entry point (tools.cli.main, in this process: one Python
+    start-up for all of them instead of one each, which cost a minute of the test suite)."""
+    from tools.cli import main
+
+    for k in [k for k in os.environ if k.startswith("FLEXFORM_")]:
+        monkeypatch.delenv(k)
+    capsys.readouterr()
+    failures = []
+    for label, argv, path, field, ns in cases(tmp_path):
+        try:
+            rc = main(argv)
+        except SystemExit as e:  # argparse
+            rc = e.code
+        failures += check(label, rc, capsys.readouterr().err, path, field, ns)
+    assert not failures, "\n".join(failures)
+
+
+@pytest.mark.timeout(180)
+def test_broken_files_through_the_real_command_line(tmp_path):
+    """One case of each kind (sim, up, a stack, a fault file) as people type it: `python -m
+    tools.cli ...`, all started at once."""
+    todo = [c for c in cases(tmp_path) if c[0] in ("sim:dt_wrong_type", "up:negative_alpha", "up:not_toml",
+                                                    "stack:bad_count", "faults:drop_above_one")]
+    assert len(todo) == 5
     env = {k: v for k, v in os.environ.items() if not k.startswith("FLEXFORM_")}
     procs = [(c, subprocess.Popen([sys.executable, "-m", "tools.cli", *c[1]], cwd=REPO, env=env, text=True,
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE)) for c in todo]
@@ -151,9 +184,5 @@ def test_every_broken_file_is_one_line_naming_file_and_field_and_exit_2(tmp_path
             proc.kill()
             failures.append(f"{label}: still running after 120 s (a run started?)")
             continue
-        lines = err.strip().splitlines()
-        if proc.returncode != 2 or len(lines) != 1 or str(path) not in lines[0] or f": {field}: " not in lines[0]:
-            failures.append(f"{label}: rc={proc.returncode} stderr={err!r} (want {path} and {field})")
-        if ns is not None and (left := processes_with(ns)):
-            failures.append(f"{label}: processes left running {left}")
+        failures += check(label, proc.returncode, err, path, field, ns)
     assert not failures, "\n".join(failures)
