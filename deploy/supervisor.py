@@ -207,7 +207,9 @@ class Supervisor:
     def _halt(self, bus, book: Books) -> None:
         """Ask the world to end the run now and wait (up to HALT_WAIT_S) for its end event, so
         the run has one end also when it is cut short; a world that is gone ends it where it was."""
-        why = "interrupted (Ctrl-C)" if self.interrupted else f"{self.failed} failed"
+        why = "interrupted (Ctrl-C)" if self.interrupted else (
+            "the run stalled" if self.failed == "stalled" else f"{self.failed} failed")
+        self._continue_all()  # a stopped (SIGSTOP) world must be able to answer
         self._event(book, "halt", why)
         self.say(f"event=halt why={why!r} tick={book.last_tick}")
         deadline = time.monotonic() + HALT_WAIT_S
@@ -303,8 +305,18 @@ class Supervisor:
             sys.stderr.write("\r" + line)
             sys.stderr.flush()
 
+    def _continue_all(self) -> None:
+        """SIGCONT to every running child: one stopped by SIGSTOP handles its signals again."""
+        for c in self.children:
+            if c.running:
+                try:
+                    c.proc.send_signal(signal.SIGCONT)
+                except ProcessLookupError:
+                    pass
+
     def stop_all(self) -> None:
-        """Reverse order: SIGINT, then SIGTERM after 5 s, then SIGKILL after 5 more."""
+        """Reverse order: SIGINT, then SIGTERM after 5 s, then SIGKILL after 5 more. Each signal
+        is followed by SIGCONT (as systemd does), so a stopped process handles it at once."""
         for c in reversed(self.children):
             c.next_start = 0.0
             if not c.running:
@@ -312,6 +324,8 @@ class Supervisor:
             for sig, wait in ((signal.SIGINT, STOP_GRACE_S), (signal.SIGTERM, STOP_GRACE_S), (signal.SIGKILL, 5.0)):
                 try:
                     c.proc.send_signal(sig)
+                    if sig != signal.SIGKILL:
+                        c.proc.send_signal(signal.SIGCONT)
                 except ProcessLookupError:
                     break
                 try:

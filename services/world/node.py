@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
                 late_ticks += int(late > 0.5 * dt)
                 lateness.add(late * 1e3)
                 deadline = t_wall0 + (k + 1) * dt
-                while not bus.stopping and (left := deadline - time.monotonic()) > 0:
+                while not bus.stopping and end_why is None and (left := deadline - time.monotonic()) > 0:
                     take(bus.recv(timeout=left))
                 take(bus.poll())
                 present = (time.monotonic() - got_at) < ONBOARD_WATCHDOG_PERIODS * dt
@@ -201,8 +201,8 @@ def main(argv: list[str] | None = None) -> int:
                     # wait for the drivers whose actuation(k) has not crossed and that are alive
                     waiting = [name for key, name in drivers if last_tick.get(key, -1) < k and name in sent_to]
                     status_due = ctrl_up and last_tick.get(status_key, -1) < k and "controller" in controller.alive
-                    if time.monotonic() > deadline or ((not waiting or alive.alive.isdisjoint(waiting))
-                                                       and not status_due):
+                    if end_why is not None or time.monotonic() > deadline or (
+                            (not waiting or alive.alive.isdisjoint(waiting)) and not status_due):
                         break
                     take(bus.recv(timeout=min(0.05, max(deadline - time.monotonic(), 0.0))))
                 present = got_tick >= k
