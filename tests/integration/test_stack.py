@@ -62,15 +62,13 @@ def test_paper_s2_through_the_stack(tmp_path):
 
 
 def test_lockstep_is_deterministic(tmp_path):
-    sc1 = scenario_variant(tmp_path, "paper-s1", t_max=2.0)
-    _, a, _ = run_up(str(sc1), out=tmp_path / "a", ns="t-det-a")
-    _, b, _ = run_up(str(sc1), out=tmp_path / "b", ns="t-det-b")
-    assert a["t_end"] == b["t_end"] == pytest.approx(2.0)
-    assert a["stack"]["digests"] == b["stack"]["digests"]
+    """paper-s2 (physics noise, moving obstacles) twice at one seed and once at another.
+    (paper-s1's twice-the-same is test_faults_stack's, with faults on top.)"""
     sc2 = scenario_variant(tmp_path, "paper-s2", t_max=1.5)
     _, c, _ = run_up(str(sc2), "--seed", "7", out=tmp_path / "c", ns="t-det-c")
     _, d, _ = run_up(str(sc2), "--seed", "7", out=tmp_path / "d", ns="t-det-d")
     _, e, _ = run_up(str(sc2), "--seed", "8", out=tmp_path / "e", ns="t-det-e")
+    assert c["t_end"] == d["t_end"] == pytest.approx(1.5)
     assert c["stack"]["digests"] == d["stack"]["digests"]
     assert c["stack"]["digests"]["state"] != e["stack"]["digests"]["state"]  # the noise differs
 
@@ -88,8 +86,10 @@ def test_realtime_keeps_wall_clock_pace(tmp_path):
 @pytest.mark.parametrize("victim", ["driver-2", "controller", "tracker"])
 def test_kill_9_mid_run(tmp_path, victim):
     """kill -9 at about t = 5 s: no contact, every robot left without fresh commands brakes to
-    rest within its braking distance, the supervisor restarts the process, the target is reached."""
-    up = Up("paper-s1", out=tmp_path / "run", ns=f"t-kill-{victim}")
+    rest within its braking distance, the supervisor restarts the process, the target is reached
+    (the tracker's run stops at 12 s: its kill leaves no robot without commands)."""
+    scene = "paper-s1" if victim != "tracker" else str(scenario_variant(tmp_path, "paper-s1", t_max=12.0))
+    up = Up(scene, out=tmp_path / "run", ns=f"t-kill-{victim}")
     obs = None
     try:
         obs = Observer(up, n=4)
@@ -112,7 +112,9 @@ def test_kill_9_mid_run(tmp_path, victim):
             obs.close()
         up.close()
     assert s["stack"]["services"][victim]["restarts"] == 1
-    assert not any(s["contacts"].values()) and s["reached"], s
+    assert not any(s["contacts"].values()) and (s["reached"] or victim == "tracker"), s
+    if victim == "tracker":
+        assert s["t_end"] == pytest.approx(12.0) and not any(s["violations"].values()), s
     sc = load_scenario("paper-s1")
     last = min(max(obs.P) - 1, round(s["t_end"] / sc.dt))  # then the stack stops, controller first
     first = dict.fromkeys(range(4), k_kill)
