@@ -16,6 +16,27 @@ def uncontrolled_line(intervals: list[dict]) -> str:
     return "; ".join(one(iv) for iv in intervals) if intervals else "none"
 
 
+def recording_line(rec: dict | None) -> str:
+    """`complete: 70834 messages, lag p99 13 ms (max 30)`, or what is missing / unchecked."""
+    if rec is None:
+        return "off (--no-record)"
+    lag = rec.get("arrival_lag_ms") or {}
+    tail = f", lag p99 {lag['p99']:g} ms (max {lag['max']:g})" if lag.get("p99") is not None else ""
+    if rec["complete"]:
+        return f"complete: {rec['recorded']} messages{tail}"
+    parts = []
+    if rec["missing"]:
+        lost = sum(rec["missing"].values())
+        parts.append(f"LOST {lost} of {rec['published']}: " + ", ".join(
+            f"{k.split('/', 2)[-1]} {n}" for k, n in list(rec["missing"].items())[:4])
+            + (" ..." if len(rec["missing"]) > 4 else ""))
+    if rec["unchecked"]:
+        parts.append(f"{len(rec['unchecked'])} keys unchecked (no count from {', '.join(rec['no_ledger']) or 'their publisher'})")
+    if rec.get("surplus"):
+        parts.append(f"surplus on {len(rec['surplus'])} keys")
+    return "INCOMPLETE: " + "; ".join(parts) + tail
+
+
 def summary_table(s: dict) -> str:
     def f(x, p=3):
         return "-" if x is None else f"{x:.{p}f}"
@@ -36,6 +57,7 @@ def summary_table(s: dict) -> str:
         *([("uncontrolled", uncontrolled_line(s["uncontrolled"]))] if "uncontrolled" in s else []),
         ("controller", f"ticks={ctl['ticks']}  tick p50={f(ctl['tick_ms']['p50'])} ms  "
                        f"infeasible={ctl['infeasible']}  fallbacks={ctl['fallbacks']}"),
+        *([("recording", recording_line(s["recording"]))] if "recording" in s else []),
         ("stack", f"wall={st['wall_s']:.1f} s  realtime_factor={f(st['realtime_factor'], 2)}  "
                   f"restarts={st['restarts']}  rejected={st['rejected']}  "
                   f"state->cmd p50={f(st['state_to_cmd_ms']['p50'])} ms p99={f(st['state_to_cmd_ms']['p99'])} ms"),

@@ -80,3 +80,14 @@ def test_hold_rule_needs_an_unbroken_streak():
     got = [rule.take(t, r) for t, r in zip(ts, reached, strict=True)]
     # reached at 2.0 again after the break at 1.5: held at 3.0 (not at 1.5 from the first streak)
     assert got == [False, False, False, False, False, False, True, True] and rule.t_reached == 2.0
+
+
+def test_the_console_line_says_complete_or_what_was_lost():
+    from tools.stack_report import recording_line
+
+    acc = account([ledger("controller", 2, status=10)], {C: 7}, [("controller", 2)])
+    acc["arrival_lag_ms"] = {"p99": 13.0, "max": 30.5}
+    assert recording_line(acc) == "INCOMPLETE: LOST 3 of 10: controller/status 3, lag p99 13 ms (max 30.5)"
+    acc = account([ledger("controller", 2, status=10)], {C: 10}, [("controller", 2)])
+    assert recording_line(acc) == "complete: 10 messages"
+    assert recording_line(None) == "off (--no-record)"
