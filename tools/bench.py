@@ -1,8 +1,14 @@
 """`flexform bench`: speed figures, printed and written as JSON.
 
 controller: the controller tick (U_f + CBF rows + QP) on every tick of paper-s1
-and paper-s2 with both backends, and a scaling table over N for random
-formations with 2-3 obstacles.
+and paper-s2 with each backend (cvxpy: prob.solve per tick; cvxpy-param: CVXPY's
+compiled map + persistent Clarabel; daqp), a scaling table over N for random
+formations with 2-3 obstacles, and cvxpy-param's compile time per row set.
+
+    python -m tools.bench tolerances [--json FILE]
+
+sweeps cvxpy-param's Clarabel tolerances: every tick's QP of five scenes (and random
+states) against DAQP, max |u - u_daqp|, iterations, solve time and non-"Solved" statuses.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from common.config import load_scenario, parse_scenario
 from common.metrics import tick_stats
 from tools.sim import run_sim
 
-BACKENDS = ("cvxpy", "daqp")
+BACKENDS = ("cvxpy", "cvxpy-param", "daqp")
 SCALING_N = (4, 5, 10, 20, 50)
 
 
@@ -50,40 +56,53 @@ def random_scenario(n: int, seed: int, t_max: float) -> dict:
     }
 
 
+def _record(name: str, sc, backend: str, res, **extra) -> dict:
+    st = tick_stats(res.trajectory["tick_ms"][1:])  # tick 0 pays for imports/compile/solver setup
+    qp = tick_stats(res.trajectory["solve_ms"][1:])
+    return {"name": f"{name}/{backend}", "scenario": name, "n_robots": sc.n, "backend": backend,
+            "ticks": len(res.trajectory["t"]) - 1, "tick_ms_p50": st["p50"], "tick_ms_p99": st["p99"],
+            "tick_ms_max": st["max"], "qp_ms_p50": qp["p50"], "qp_ms_p99": qp["p99"],
+            "first_tick_ms": round(float(res.trajectory["tick_ms"][0]), 3), **extra}
+
+
+def compile_ms(sc) -> dict[str, float]:
+    """cvxpy-param's compile of this scene's row set (both problems, self-checks included): a
+    first one (cache cleared) and a second, cached one; the time to a ready Controller."""
+    from services.controller import qp_param
+    from services.controller.core import Controller
+
+    qp_param._CACHE.clear()
+    t0 = time.perf_counter()
+    Controller(sc, backend="cvxpy-param")
+    t1 = time.perf_counter()
+    Controller(sc, backend="cvxpy-param")
+    t2 = time.perf_counter()
+    return {"compile_ms": round(1e3 * (t1 - t0), 1), "compile_cached_ms": round(1e3 * (t2 - t1), 2)}
+
+
 def controller_records(quick: bool = False) -> list[dict]:
     records = []
-    for name in ("paper-s1", "paper-s2"):
-        sc = load_scenario(name)
-        if quick:
-            sc = sc.replace(t_max=2.0)
-        for backend in BACKENDS:
+    scenes = [(name, load_scenario(name)) for name in ("paper-s1", "paper-s2")]
+    scenes = [(name, sc.replace(t_max=2.0) if quick else sc) for name, sc in scenes]
+    scenes += [(f"random-n{n}", parse_scenario(random_scenario(n, seed=n, t_max=0.5 if quick else 3.0),
+                                               f"<random n={n}>")) for n in SCALING_N]
+    for name, sc in scenes:
+        for backend in BACKENDS:  # one scene's backends back to back: the host changes slowly
+            extra = compile_ms(sc) if backend == "cvxpy-param" else {}
             res = run_sim(sc, backend=backend)
-            st = tick_stats(res.trajectory["tick_ms"][1:])  # tick 0 pays for imports/compile
-            qp = tick_stats(res.trajectory["solve_ms"][1:])
-            records.append({"name": f"{name}/{backend}", "scenario": name, "n_robots": sc.n, "backend": backend,
-                            "ticks": len(res.trajectory["t"]) - 1, "tick_ms_p50": st["p50"],
-                            "tick_ms_p99": st["p99"], "tick_ms_max": st["max"], "qp_ms_p50": qp["p50"],
-                            "qp_ms_p99": qp["p99"]})
-            print(_row(records[-1]), flush=True)
-    for n in SCALING_N:
-        sc = parse_scenario(random_scenario(n, seed=n, t_max=0.5 if quick else 3.0), f"<random n={n}>")
-        for backend in BACKENDS:
-            res = run_sim(sc, backend=backend)
-            st = tick_stats(res.trajectory["tick_ms"][1:])
-            qp = tick_stats(res.trajectory["solve_ms"][1:])
-            active = float(np.mean(res.trajectory["n_active"] > 0))
-            records.append({"name": f"random-n{n}/{backend}", "scenario": f"random-n{n}", "n_robots": n,
-                            "backend": backend, "ticks": len(res.trajectory["t"]) - 1,
-                            "tick_ms_p50": st["p50"], "tick_ms_p99": st["p99"], "tick_ms_max": st["max"],
-                            "qp_ms_p50": qp["p50"], "qp_ms_p99": qp["p99"],
-                            "ticks_with_active_rows": round(active, 3)})
+            if name.startswith("random"):
+                extra["ticks_with_active_rows"] = round(float(np.mean(res.trajectory["n_active"] > 0)), 3)
+            records.append(_record(name, sc, backend, res, **extra))
             print(_row(records[-1]), flush=True)
     return records
 
 
 def _row(r: dict) -> str:
-    return (f"{r['name']:<22} N={r['n_robots']:<3} ticks={r['ticks']:<5} tick p50={r['tick_ms_p50']:.3f} ms  "
+    line = (f"{r['name']:<28} N={r['n_robots']:<3} ticks={r['ticks']:<5} tick p50={r['tick_ms_p50']:.3f} ms  "
             f"p99={r['tick_ms_p99']:.3f} ms  (QP p50={r['qp_ms_p50']:.3f} ms)")
+    if "compile_ms" in r:
+        line += f"  compile {r['compile_ms']:.0f} ms (cached {r['compile_cached_ms']:.2f} ms)"
+    return line
 
 
 REPEATS = 3  # lockstep pairs (with / without recorder) per `bench stack`
@@ -183,11 +202,22 @@ def _stack_row(r: dict) -> str:
     return line
 
 
+def cpu_model() -> str | None:
+    """/proc/cpuinfo's model name (platform.processor() is empty on Linux)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
 def machine(load_at_start: list[float] | None) -> dict:
     import os
 
     return {"date": time.strftime("%Y-%m-%d"), "python": platform.python_version(),
-            "machine": platform.machine(), "cpus": os.cpu_count(), "processor": platform.processor() or None,
+            "machine": platform.machine(), "cpus": os.cpu_count(), "processor": cpu_model(),
             "load_avg_at_start": load_at_start}
 
 
@@ -237,3 +267,122 @@ def main(args) -> int:
         Path(args.json).write_text(json.dumps([{**r, "machine": m} for r in records], indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0
+
+
+# --- cvxpy-param's Clarabel tolerances (python -m tools.bench tolerances) -----------------
+
+TOL_SCENES = (("paper-s1", None), ("paper-s2", None), ("hexagon-gap", None), ("octagon-4", None),
+              ("turn-scale", None), ("paper-s2", "paper"))
+TOL_GRID = ((1e-8, 1e-8), (1e-9, 1e-9), (1e-10, 1e-10), (1e-11, 1e-10), (1e-12, 1e-10), (1e-13, 1e-12),
+            (1e-14, 1e-12), (1e-15, 1e-13))  # (duality gap abs = rel, feasibility)
+
+
+def qp_instances(name: str, form: str | None):
+    """Every tick's QP of a DAQP run (u_f, A, b, c_x, c_y) and the controller that built the rows."""
+    from services.controller.core import Controller
+    from tools.sim import true_obstacles
+
+    sc = load_scenario(name)
+    tr = run_sim(sc, backend="daqp", form=form).trajectory
+    ctrl = Controller(sc, backend="daqp", form=form)
+    out = []
+    for k in range(len(tr["t"])):
+        A, b, _, _, (c_x, c_y) = ctrl.rows.build(tr["P"][k], tr["Pdot"][k], true_obstacles(sc, tr["t"][k]))
+        out.append((tr["U_f"][k].ravel().copy(), A.copy(), b.copy(), c_x.copy(), c_y.copy()))
+    return sc, ctrl, out
+
+
+def random_qp_instances(form: str, n: int = 400, seed: int = 7):
+    """Random states of paper-s2 (most need the relaxed problem), as tests/unit/test_qp_backends.py."""
+    from services.controller.cbf_rows import Obstacles
+    from services.controller.core import Controller
+
+    sc = load_scenario("paper-s2")
+    ctrl = Controller(sc, backend="daqp", form=form)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        g = rng.uniform(2, 12, 2)
+        P, Pdot = g[:, None] + rng.normal(0, 1.2, (2, sc.n)), rng.normal(0, 1.5, (2, sc.n))
+        U_f = rng.normal(0, 6, (2, sc.n))
+        obs = Obstacles(g[:, None] + rng.normal(0, 2.0, (2, 3)), rng.normal(0, 0.5, (2, 3)), np.full(3, 0.6))
+        A, b, _, _, (c_x, c_y) = ctrl.rows.build(P, Pdot, obs)
+        out.append((U_f.ravel().copy(), A.copy(), b.copy(), c_x.copy(), c_y.copy()))
+    return sc, ctrl, out
+
+
+def tolerance_run(sc, ctrl, instances, settings: dict) -> dict:
+    """cvxpy-param's persistent solvers with `settings` (hard and relaxed alike) against DAQP
+    on the same QPs; the relaxed problem where DAQP finds the hard one infeasible. The
+    solver's own answer is taken (no AlmostSolved re-solve), so its failures show."""
+    from services.controller.qp import DaqpQP
+    from services.controller.qp_param import CvxpyParamQP
+
+    new = CvxpyParamQP(ctrl.rows.M, ctrl.alpha, sc.cbf.slack_weight, hard_settings=settings,
+                       soft_settings=settings)
+    ref = DaqpQP(ctrl.rows.M, ctrl.alpha, sc.cbf.slack_weight)
+    model = new.compiled.model
+    out = {kind: {"du": [], "iters": [], "ms": []} for kind in ("hard", "slack")}
+    statuses: dict[str, int] = {}
+    for u_f, A, b, c_x, c_y in instances:
+        n = len(u_f) // 2
+        rd = ref.solve(u_f, A, b, c_x, c_y)
+        for kind, s in (("hard", new.hard), ("slack", new.soft)):
+            if kind == "slack":
+                if rd.ok:
+                    break
+                rd = ref.solve_slack(u_f, A, b, c_x, c_y)
+            t0 = time.perf_counter()
+            for par, val in zip(new._tick_params, (u_f[:n], u_f[n:], c_x, c_y, b), strict=True):
+                s.p[s.c.slices[par.id]] = val
+            status, x = s.solve()
+            out[kind]["ms"].append((time.perf_counter() - t0) * 1e3)
+            out[kind]["iters"].append(s.iterations)
+            if status != "optimal":
+                statuses[f"{kind}:{status}"] = statuses.get(f"{kind}:{status}", 0) + 1
+            if (x is not None) != rd.ok and not (kind == "hard" and status == "infeasible"):
+                statuses[f"{kind}:disagrees"] = statuses.get(f"{kind}:disagrees", 0) + 1
+            if x is not None and rd.ok:
+                idx = s.c.var_index
+                u = np.clip(np.concatenate((x[idx[model.ux.id]], x[idx[model.uy.id]])), -ref.box, ref.box)
+                out[kind]["du"].append(float(np.max(np.abs(u - rd.u))))
+    rec: dict = {"qps": len(out["hard"]["iters"]), "slack_qps": len(out["slack"]["iters"])}
+    for kind, o in out.items():
+        rec[f"{kind}_du_max"] = max(o["du"], default=None)
+        rec[f"{kind}_iters_mean"] = round(float(np.mean(o["iters"])), 2) if o["iters"] else None
+        rec[f"{kind}_iters_max"] = max(o["iters"], default=None)
+        rec[f"{kind}_ms_p50"] = round(float(np.median(o["ms"])), 4) if o["ms"] else None
+    rec["statuses"] = statuses
+    return rec
+
+
+def tolerance_records(equilibrate=(False,)) -> list[dict]:
+    from services.controller.qp_param import HARD_SETTINGS
+
+    sets = [(f"{n}/{f or 'sound'}", *qp_instances(n, f)) for n, f in TOL_SCENES]
+    sets += [(f"random-{f}", *random_qp_instances(f)) for f in ("sound", "paper")]
+    records = []
+    for name, sc, ctrl, inst in sets:
+        for eq in equilibrate:
+            for gap, feas in TOL_GRID:
+                st = {**HARD_SETTINGS, "tol_gap_abs": gap, "tol_gap_rel": gap, "tol_feas": feas,
+                      "equilibrate_enable": eq}
+                r = {"set": name, "gap": gap, "feas": feas, "equilibrate": eq,
+                     **tolerance_run(sc, ctrl, inst, st)}
+                records.append(r)
+                print(json.dumps(r), flush=True)
+    return records
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m tools.bench", description="cvxpy-param's tolerance sweep")
+    ap.add_argument("what", choices=("tolerances",))
+    ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--equilibrate", action="store_true", help="also with Clarabel's equilibration on")
+    a = ap.parse_args()
+    m = machine(load_average())
+    recs = tolerance_records((False, True) if a.equilibrate else (False,))
+    if a.json:
+        Path(a.json).write_text(json.dumps({"machine": m, "records": recs}, indent=1) + "\n")

@@ -1,12 +1,14 @@
 """The QP (35): min sum ||U_i - U_fi||^2  s.t.  A u <= b,  |u| <= alpha.
 
-Two backends solve the same rows:
-- `CvxpyQP` (default): built once per scenario; every per-tick quantity is a
+Three backends solve the same rows:
+- `CvxpyQP` ("cvxpy"): built once per scenario; every per-tick quantity is a
   cp.Parameter (DPP, compiled once). Only the per-row 2-vectors (c_x, c_y) are
   parameters; the constant sparse body map M selects the inputs, so
   A u = c_x * (M u_x) + c_y * (M u_y) and the parameter map stays O(R), not O(R N).
-  Solved by Clarabel.
-- `DaqpQP`: the dense matrices handed straight to DAQP's active-set solver.
+  Solved by `prob.solve` with Clarabel, a new solver each tick.
+- "cvxpy-param" (qp_param.py): the same two problems, compiled once; per tick only
+  CVXPY's compiled parameter map and one persistent Clarabel solver per problem.
+- `DaqpQP` ("daqp"): the dense matrices handed straight to DAQP's active-set solver.
 
 Variables are ordered u = [U_x (N); U_y (N)]. Their bounds are the box |u| <= alpha
 unless `set_bounds` narrows them (a robot whose input is known, not chosen, is pinned
@@ -176,7 +178,13 @@ class DaqpQP:
         return QPResult(True, x[: self.n], "optimal", ms, x[self.n:])
 
 
-BACKENDS = {"cvxpy": CvxpyQP, "daqp": DaqpQP}
+def _cvxpy_param(M: np.ndarray, alpha: np.ndarray, slack_weight: float):
+    from services.controller.qp_param import CvxpyParamQP  # imports this module
+
+    return CvxpyParamQP(M, alpha, slack_weight)
+
+
+BACKENDS = {"cvxpy": CvxpyQP, "cvxpy-param": _cvxpy_param, "daqp": DaqpQP}
 
 
 def make_backend(name: str, M: np.ndarray, alpha: np.ndarray, slack_weight: float):

@@ -1,4 +1,4 @@
-"""The two QP backends solve the same rows to the same answer.
+"""The QP backends solve the same rows to the same answer (cvxpy-param: also test_qp_param.py).
 
 On the same state CVXPY/Clarabel and DAQP agree to <= 1e-8 m/s^2 on every tick the
 hard QP solves (measured max 4.6e-9 over six scenes, docs/reproduction.md "Backend
@@ -19,10 +19,11 @@ HARD_TOL = 1e-8  # same state, hard QP solved by both (docs/reproduction.md)
 SLACK_TOL = 1e-6  # same state, slack re-solve on both (measured <= 1.6e-7 on random states)
 
 
+@pytest.mark.parametrize("backend", ("cvxpy", "cvxpy-param"))
 @pytest.mark.parametrize("form", ("sound", "paper"))
-def test_backends_agree_on_random_states(form):
+def test_backends_agree_on_random_states(form, backend):
     sc = load_scenario("paper-s2")
-    a = Controller(sc, backend="cvxpy", form=form)
+    a = Controller(sc, backend=backend, form=form)
     b = Controller(sc, backend="daqp", form=form)
     rng = np.random.default_rng(7)
     n_active = 0
