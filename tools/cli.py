@@ -144,6 +144,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return bench.main(args)
 
 
+# the controller's QP backends, default first (services.controller.qp.BACKENDS / DEFAULT_BACKEND,
+# spelled here too so `flexform --help` need not import CVXPY; a unit test keeps them equal)
+BACKEND_NAMES = ("cvxpy-param", "cvxpy", "daqp")
 UNSAFE_START_HELP = ("run even if the start breaks a CBF bound (robots closer than cbf.d_min_agent or "
                      "farther than cbf.d_max, a robot inside an obstacle's bound): recovery experiments")
 
@@ -158,7 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", help="scenario name in deploy/scenarios (paper-s1) or a path to a .toml")
     s.add_argument("--no-cbf", action="store_true", help="no CBF rows: U = U_f clipped to the box")
     s.add_argument("--form", choices=("paper", "sound"), help="CBF form (default: the scenario's cbf.form)")
-    s.add_argument("--backend", choices=("cvxpy", "daqp"), default="cvxpy", help="QP backend (default cvxpy)")
+    s.add_argument("--backend", choices=BACKEND_NAMES, default=BACKEND_NAMES[0],
+                   help=f"QP backend (default {BACKEND_NAMES[0]}: CVXPY + Clarabel, compiled once; daqp: the fast cross-check)")
     s.add_argument("--out", metavar="DIR", help="output folder (default runs/<scenario>-<timestamp>/)")
     s.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -176,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--ns", help="Zenoh namespace (default: a fresh one per run)")
     u.add_argument("--out", metavar="DIR", help="run folder (default runs/<scenario>-<timestamp>/)")
     u.add_argument("--stack", default="default", help="stack for a bare scenario (default: default)")
-    u.add_argument("--backend", choices=("cvxpy", "daqp"), help="override the controller's QP backend")
+    u.add_argument("--backend", choices=BACKEND_NAMES, help="override the controller's QP backend")
     u.add_argument("--faults", metavar="FILE", help="fault policy (TOML) applied on every node's receive side")
     u.add_argument("--port", type=int, help="rendezvous port other tools connect to (default: a free one)")
     u.add_argument("--host", default="127.0.0.1",

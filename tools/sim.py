@@ -62,7 +62,7 @@ class Progress:
             sys.stderr.write("\n")
 
 
-def run_sim(sc: Scenario, *, backend: str = "cvxpy", form: str | None = None, cbf: bool = True,
+def run_sim(sc: Scenario, *, backend: str = "cvxpy-param", form: str | None = None, cbf: bool = True,
             seed: int | None = None, progress: bool = False) -> SimResult:
     seed = sc.seed if seed is None else seed
     ctrl = Controller(sc, backend=backend, form=form, cbf_enabled=cbf)

@@ -56,7 +56,7 @@ class Diagnostics:
 class Controller:
     """Formation controller + CBF safety filter for one scenario."""
 
-    def __init__(self, scenario: Scenario, *, backend: str = "cvxpy", form: str | None = None,
+    def __init__(self, scenario: Scenario, *, backend: str = "cvxpy-param", form: str | None = None,
                  cbf_enabled: bool | None = None, obstacle_slots: int | None = None):
         cbf = scenario.cbf
         if form is not None:

@@ -39,6 +39,7 @@ from common.node import (
 from services.controller.cbf_rows import Obstacles
 from services.controller.control_status import ControlStatus
 from services.controller.core import Controller
+from services.controller.qp import BACKENDS, DEFAULT_BACKEND
 
 SERVICE = "controller"
 HISTORY = 256  # ticks of sent commands kept, to predict stale states
@@ -111,7 +112,7 @@ def obstacles_from_tracks(msg: Tracks | None, extra_s: float) -> Obstacles:
 
 def main(argv: list[str] | None = None) -> int:
     p = node_parser(SERVICE)
-    p.add_argument("--backend", choices=("cvxpy", "daqp"), default="cvxpy")
+    p.add_argument("--backend", choices=tuple(BACKENDS), default=DEFAULT_BACKEND)
     p.add_argument("--form", choices=("paper", "sound"))
     p.add_argument("--cmd-timeout", type=int, default=6, help="the drivers' watchdog, in control periods")
     args = p.parse_args(argv)

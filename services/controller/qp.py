@@ -185,6 +185,7 @@ def _cvxpy_param(M: np.ndarray, alpha: np.ndarray, slack_weight: float):
 
 
 BACKENDS = {"cvxpy": CvxpyQP, "cvxpy-param": _cvxpy_param, "daqp": DaqpQP}
+DEFAULT_BACKEND = "cvxpy-param"  # the card's: CVXPY-parameterized, Clarabel-solved
 
 
 def make_backend(name: str, M: np.ndarray, alpha: np.ndarray, slack_weight: float):

@@ -134,3 +134,10 @@ def test_clarabel_updates_in_place():
         c.P, q2, sp.csc_array((A2, c.A_pattern.indices, c.A_pattern.indptr), shape=c.A_pattern.shape), b2,
         c.cones, st).solve().x)
     assert np.allclose(updated, fresh, rtol=0, atol=1e-12) and not np.allclose(updated, first, atol=1e-3)
+
+
+def test_the_cli_offers_the_backends_with_the_default_first():
+    from services.controller.qp import BACKENDS, DEFAULT_BACKEND
+    from tools.cli import BACKEND_NAMES
+
+    assert set(BACKEND_NAMES) == set(BACKENDS) and BACKEND_NAMES[0] == DEFAULT_BACKEND
