@@ -3,18 +3,27 @@
     flexform monitor [--spawn | --web PORT | --save FILE.rrd] [--ns NS] [--connect EP]
                      [--run RUN_DIR] [--from REC.mcap] [--scenario S] [--rate HZ]
 
-Live: a Bus "monitor" in namespace NS (connect via --connect, --run's supervisor
-port, or FLEXFORM_ZENOH_CONNECT) takes the newest message of each stream it draws
-and logs a frame at most --rate times per wall second. --from: every message of
-the MCAP in log-time order, a frame whenever sim time advanced 1/rate s; exits at
-the end of the file. Sinks combine (--spawn --save x.rrd). What is drawn, and
-where, is tools/monitor_log.py. Also a stack node: `python -m tools.monitor
---scenario S --ns NS [--seed N] [--realtime] --spawn` (declares alive/monitor).
+Every entity is logged at its message's sim time (timeline `sim_time`, seconds).
+--from: the recording in sim-time order (the recorder's log-time order runs streams
+seconds apart): every truth, sheet, target and event, and of the controller status, tracks
+and robot states one per 1/--rate s of sim time (every status is read for the events); the
+view opens at t = 0 and plays. Live: a Bus "monitor" in namespace NS (connect via
+--connect, --run's supervisor port, or FLEXFORM_ZENOH_CONNECT) draws, at most --rate times
+per wall second, the newest truth, sheet, status, tracks and states, each at its own sim
+time, and every event and target as it comes; every status is read for the events. The
+view follows the newest data. Not every truth: decoding and drawing each costs more CPU
+than a lockstep stack's real-time processes leave an ordinary process (the kernel's
+RT-throttle remainder), and a monitor that drew them all fell seconds behind the run.
+The whole run, every truth and sheet, is `flexform monitor --from RUN_DIR`.
+Sinks combine (--spawn --save x.rrd). What is drawn, and where, is tools/monitor_log.py.
+Also a stack node: `python -m tools.monitor --scenario S --ns NS [--seed N] [--realtime]
+--spawn` (declares alive/monitor).
 """
 
 from __future__ import annotations
 
 import argparse
+import heapq
 import json
 import logging
 import re
@@ -27,7 +36,20 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from common.config import ConfigError, load_scenario, parse_scenario
-from common.messages import MESSAGE_TYPES, Message, MessageError, decode, type_for_key
+from common.messages import (
+    MESSAGE_TYPES,
+    ControllerStatus,
+    Event,
+    Message,
+    MessageError,
+    Sheet,
+    State,
+    Target,
+    Tracks,
+    Truth,
+    decode,
+    type_for_key,
+)
 
 # Rerun is imported when the monitor runs, not when `flexform` builds its parser
 # (importing it costs ~0.5 s on every other subcommand).
@@ -44,8 +66,14 @@ def _load_rerun() -> None:
 
 SERVICE = "monitor"
 EXIT_BAD_INPUT = 2
-RATE_DEFAULT = 30.0  # frames per second (wall live, sim time --from)
+RATE_DEFAULT = 30.0  # paced streams: per wall second live, per sim second --from
 GRPC_PORT_DEFAULT = 9876
+DRAWN = frozenset({Truth, Sheet, Tracks, ControllerStatus, Target, Event, State})
+EVERY = (Event, Target)  # rare: drawn each as it comes, live and --from
+PACED = frozenset({ControllerStatus, Tracks, State})  # --from: one per 1/rate s of sim time
+# --from: how far (sim s) a recording's log-time order may run one stream behind another
+# and still be drawn in sim-time order (which the active rows' join with truth needs)
+REORDER_S = 60.0
 log = logging.getLogger("flexform.monitor")
 
 
@@ -67,7 +95,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--run", metavar="RUN_DIR", help="a `flexform up --out RUN_DIR` folder: take its port and ns")
     src.add_argument("--profile", help="Zenoh profile (local, multi-host or a .json5 path)")
     src.add_argument("--scenario", help="scenario name or .toml (robot size, target, obstacle radii)")
-    src.add_argument("--rate", type=float, default=RATE_DEFAULT, help="frames per second (default 30)")
+    src.add_argument("--rate", type=float, default=RATE_DEFAULT,
+                     help="frames per second: live (wall), of the newest of each stream; --from (sim), "
+                          "of status, tracks and states (truth, sheet, events: every one) (default 30)")
     # what every stack node accepts (common.node.node_parser), so the supervisor can start this one
     p.add_argument("--seed", type=int, help=argparse.SUPPRESS)
     p.add_argument("--realtime", action="store_true", help=argparse.SUPPRESS)
@@ -108,16 +138,20 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     rec = rr.RecordingStream("flexform", recording_id=f"flexform-{ns}" if not args.from_ else None)
     try:
-        open_sinks(rec, args)
         if args.from_:
+            metadata, recorded = read_metadata(Path(args.from_))
+            scene = scene or scene_from_mcap_metadata(metadata, args.from_) or Scene()
+            open_sinks(rec, args, blueprint(scene))
             _install_signals(stop)
-            code = from_mcap(rec, Path(args.from_), scene, args.rate, stop)
+            code = from_mcap(rec, Path(args.from_), scene, recorded, args.rate, stop)
             if args.web and not stop.is_set():  # the server lives in this process: keep it up for viewers
                 print("flexform monitor: recording done; serving it until Ctrl-C", flush=True)
                 while not stop.wait(0.2):  # a timeout: the signal may land on one of Rerun's threads
                     pass
             return code
-        return live(rec, ns, connect, args.profile, scene or Scene(), args.rate)
+        scene = scene or Scene()
+        open_sinks(rec, args, blueprint(scene, live=True))
+        return live(rec, ns, connect, args.profile, scene, args.rate)
     finally:
         try:
             rec.flush(timeout_sec=3.0)
@@ -146,7 +180,7 @@ def _live_target(args) -> tuple[str, list[str] | None]:
     return ns or "default", connect
 
 
-def open_sinks(rec: rr.RecordingStream, args) -> None:
+def open_sinks(rec: rr.RecordingStream, args, bp) -> None:
     sinks: list = []
     if args.save:
         sinks.append(rr.FileSink(args.save))
@@ -159,7 +193,7 @@ def open_sinks(rec: rr.RecordingStream, args) -> None:
     if args.web:
         server = rr.GrpcServerSink(port=args.grpc_port)
         sinks.append(server)
-    rec.set_sinks(*sinks, default_blueprint=blueprint())
+    rec.set_sinks(*sinks, default_blueprint=bp)
     if server is not None:
         url = server.uri.replace("0.0.0.0", args.host)
         rr.serve_web_viewer(web_port=args.web, open_browser=False, connect_to=url)
@@ -193,22 +227,29 @@ def live(rec: rr.RecordingStream, ns: str, connect: list[str] | None, profile: s
     with bus:
         bus.install_signal_handlers()
         T = bus.topics
-        # Only what is drawn, newest per key: odom/cmd/actuation never cross to this process.
-        for key in (T.truth(), T.sheet(), T.tracks(), T.status(), T.target(), T.state()):
+        # Only what is drawn: odom/cmd/actuation never cross to this process. Every status is
+        # taken (for the events between frames), of the rest the newest per key.
+        bus.subscribe(T.status(), None)
+        for key in (T.truth(), T.sheet(), T.tracks(), T.target(), T.state()):
             bus.subscribe(key, None, latest_only=True)
-        bus.subscribe(T.events(), None)
+        for key in (T.events(), T.supervisor_events()):
+            bus.subscribe(key, Event)
         bus.announce()
         log.info("event=start ns=%s connect=%s rate=%g", ns, connect, rate)
         next_frame = time.monotonic()
         while not bus.stopping:
-            for key, msg in bus.poll():
-                mon.take(key, msg)
+            for _, msg in bus.poll():
+                if isinstance(msg, EVERY):
+                    mon.draw(msg)
+                else:
+                    mon.take(msg)
             mon.frame()
             next_frame = max(next_frame + period, time.monotonic())
             while not bus.stopping and (left := next_frame - time.monotonic()) > 0:
                 time.sleep(min(left, 0.05))  # frame pacing; a stop request is seen within 50 ms
-        rejected = sum(bus.rejected.values())
-    log.info("event=stop frames=%d t=%.3f rejected=%d", mon.frames, mon.t, rejected)
+        rejected, overflowed = sum(bus.rejected.values()), sum(bus.overflowed.values())
+    log.info("event=stop frames=%d drawn=%d t=%.3f rejected=%d overflowed=%d", mon.frames, mon.drawn, mon.t,
+             rejected, overflowed)
     return 0
 
 
@@ -226,23 +267,41 @@ def scene_from_mcap_metadata(metadata: dict[str, str], source: str) -> Scene | N
         return None
 
 
-def read_mcap(path: Path) -> tuple[dict[str, str], Iterator[tuple[str, Message]], dict[str, int]]:
-    """(flexform metadata, messages in log-time order, rejected count per topic being filled)."""
+def read_metadata(path: Path) -> tuple[dict[str, str], set[type[Message]]]:
+    """The recording's "flexform" metadata and the message types its channels carry
+    (from the summary: empty for a crash-truncated file without one)."""
     from mcap.reader import make_reader
 
+    metadata: dict[str, str] = {}
+    recorded: set[type[Message]] = set()
     with open(path, "rb") as f:
-        metadata = {}
+        reader = make_reader(f)
         try:
-            for md in make_reader(f).iter_metadata():
+            for md in reader.iter_metadata():
                 if md.name == "flexform":
                     metadata = dict(md.metadata)
+            summary = reader.get_summary()
         except Exception as e:  # a truncated file still has its messages
             log.warning("event=metadata_unreadable path=%s error=%r", path, str(e))
+            summary = None
+        if summary is not None:
+            for ch in summary.channels.values():
+                sch = summary.schemas.get(ch.schema_id)
+                cls = (MESSAGE_TYPES.get(sch.name) if sch is not None else None) or type_for_key(ch.topic)
+                if cls is not None:
+                    recorded.add(cls)
+    return metadata, recorded
+
+
+def read_mcap(path: Path, types: frozenset[type[Message]]) -> tuple[Iterator[Message], dict[str, int]]:
+    """(the messages of these types in file order, rejected count per topic being filled)."""
+    from mcap.reader import make_reader
+
     rejected: dict[str, int] = {}
 
-    def messages() -> Iterator[tuple[str, Message]]:
+    def messages() -> Iterator[Message]:
         with open(path, "rb") as f:
-            it = make_reader(f).iter_messages(log_time_order=True)
+            it = make_reader(f).iter_messages(log_time_order=False)  # file order: in_sim_time_order sorts
             while True:
                 try:
                     schema, channel, m = next(it)
@@ -253,35 +312,53 @@ def read_mcap(path: Path) -> tuple[dict[str, str], Iterator[tuple[str, Message]]
                     return
                 cls = MESSAGE_TYPES.get(schema.name) if schema is not None else None
                 cls = cls or type_for_key(channel.topic)
-                if cls is None:
+                if cls not in types:
                     continue
                 try:
-                    yield channel.topic, decode(cls, m.data)
+                    yield decode(cls, m.data)
                 except MessageError:
                     rejected[channel.topic] = rejected.get(channel.topic, 0) + 1
 
-    return metadata, messages(), rejected
+    return messages(), rejected
 
 
-def from_mcap(rec: rr.RecordingStream, path: Path, scene: Scene | None, rate: float,
-              stop: threading.Event) -> int:
-    metadata, messages, rejected = read_mcap(path)
-    scene = scene or scene_from_mcap_metadata(metadata, str(path)) or Scene()
+def in_sim_time_order(messages: Iterator[Message], window: float) -> Iterator[Message]:
+    """messages by (sim time, publish stamp), holding each until the stream has run window s
+    of sim time past it; one that comes later than that is yielded as soon as it comes."""
+    heap: list[tuple[float, int, int, Message]] = []
+    newest = 0.0
+    for n, msg in enumerate(messages):
+        heapq.heappush(heap, (msg.t, msg.stamp_ns, n, msg))
+        newest = max(newest, msg.t)
+        while heap[0][0] < newest - window:
+            yield heapq.heappop(heap)[-1]
+    while heap:
+        yield heapq.heappop(heap)[-1]
+
+
+def from_mcap(rec: rr.RecordingStream, path: Path, scene: Scene, recorded: set[type[Message]],
+              rate: float, stop: threading.Event) -> int:
+    """Draw the recording, each message at its own sim time; the paced streams at rate per sim s."""
+    # robots come from the world's truth; the drivers' states only when nothing recorded truth
+    types = DRAWN - {State} if Truth in recorded else DRAWN
+    messages, rejected = read_mcap(path, types)
     mon = MonitorLog(rec, scene)
     mon.setup()
-    period, due = 1.0 / rate, 0.0
-    n = 0
-    for key, msg in messages:
-        mon.take(key, msg)
-        n += 1
-        if mon.t >= due:  # one frame per period of sim time, on a fixed grid
-            mon.frame()
-            due = max(due + period, mon.t)
+    period, due = 1.0 / rate, {}
+    late, t_prev = 0, 0.0
+    for msg in in_sim_time_order(messages, REORDER_S):
+        late += msg.t < t_prev  # drawn at its time all the same; only its joins may be off
+        t_prev = max(t_prev, msg.t)
+        kind = type(msg)
+        if kind not in PACED or msg.t >= due.get(kind, 0.0):
+            mon.draw(msg)
+            due[kind] = max(due.get(kind, 0.0) + period, msg.t)  # on a grid: rate per sim second
+        else:
+            mon.note(msg)
         if stop.is_set():
             break
-    mon.frame()
-    log.info("event=done path=%s messages=%d frames=%d t_end=%.3f rejected=%s", path, n,
-             mon.frames, mon.t, json.dumps(rejected))
+    log.info("event=done path=%s drawn=%d t_end=%.3f late=%d rejected=%s", path, mon.drawn, mon.t, late,
+             json.dumps(rejected))
     return 0
 
 

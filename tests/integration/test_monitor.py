@@ -7,6 +7,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -30,7 +31,9 @@ pytestmark = pytest.mark.timeout(300)
 RERUN = Path(sys.executable).with_name("rerun")
 ENTITIES = ["/world/robots", "/world/formation", "/world/virtual_agents", "/world/sheet", "/world/target",
             "/world/obstacles/true", "/world/obstacles/tracked", "/world/obstacles/uncertainty",
-            "/world/cbf/active", "/plots/errors", "/plots/timing", "/plots/min_h/agent_agent"]
+            "/world/cbf/active", "/plots/errors", "/plots/e_g", "/plots/active", "/plots/timing",
+            "/plots/min_h/agent_agent"]
+WORLD_LAG_S = 0.75  # the synthetic recorder takes the world's messages this much later (as seen: up to 12 s)
 
 
 def monitor(*args: str) -> subprocess.Popen:
@@ -49,7 +52,8 @@ def verify(rrd: Path) -> dict:
 
 
 def write_mcap(path: Path, ns: str, msgs: list[tuple[str, Message]], scenario_toml: str | None) -> None:
-    """A recording in the recorder's format: channel per key, JSON messages, JSON Schema per type."""
+    """A recording in the recorder's format: channel per key, JSON messages, JSON Schema per type,
+    log time = receive time, the world's streams received WORLD_LAG_S late (a busy recorder)."""
     from mcap.writer import Writer
 
     with open(path, "wb") as f:
@@ -59,6 +63,8 @@ def write_mcap(path: Path, ns: str, msgs: list[tuple[str, Message]], scenario_to
             w.add_metadata("flexform", {"scenario": scenario_toml, "seed": "1"})
         schemas: dict[str, int] = {}
         channels: dict[str, int] = {}
+        lag = {Topics(ns).truth(): WORLD_LAG_S, Topics(ns).sheet(): WORLD_LAG_S}
+        msgs = sorted(msgs, key=lambda km: km[1].t + lag.get(km[0], 0.0))  # in log-time order
         for seq, (key, m) in enumerate(msgs):
             name = type(m).__name__
             if name not in schemas:
@@ -67,7 +73,8 @@ def write_mcap(path: Path, ns: str, msgs: list[tuple[str, Message]], scenario_to
                 channels[key] = w.register_channel(key, "json", schemas[name])
             data = encode(m) if key != "bogus" else b'{"tick": -1}'
             t_ns = 1_000_000_000 + int(m.t * 1e9)
-            w.add_message(channels[key], log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
+            w.add_message(channels[key], log_time=t_ns + int(lag.get(key, 0.0) * 1e9), data=data,
+                          publish_time=t_ns, sequence=seq)
         w.finish()
 
 
@@ -88,32 +95,64 @@ def synthetic_run(ns: str, ticks: int) -> list[tuple[str, Message]]:
     return msgs
 
 
+def sim_times(entity: dict) -> list[float]:
+    return [t / 1e9 for t in entity["sim_time"]]
+
+
+def blueprint_of(rrd: Path) -> dict[str, dict]:
+    """The blueprint an .rrd carries: {entity path: {column: first value}} (what the viewer opens with)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(rrd)
+    out: dict[str, dict] = {}
+    for chunk in reader.stream(store=reader.blueprints()[0]).to_chunks():
+        rb = chunk.to_record_batch()
+        for col in rb.schema.names:
+            if ":" in col:
+                out.setdefault(chunk.entity_path, {})[col] = rb.column(col).to_pylist()[0]
+    return out
+
+
 def test_from_mcap_to_rrd(tmp_path):
     ticks = 200  # 2 s of sim time at dt 0.01
     rec, rrd = tmp_path / "rec.mcap", tmp_path / "y.rrd"
     scenario_toml = (ROOT / "deploy" / "scenarios" / "paper-s1.toml").read_text()
-    write_mcap(rec, "t-mon-from", synthetic_run("t-mon-from", ticks), scenario_toml)
+    msgs = synthetic_run("t-mon-from", ticks)
+    write_mcap(rec, "t-mon-from", msgs, scenario_toml)
     proc = monitor("--from", str(rec), "--save", str(rrd))
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 0, out
     assert "event=done" in out and "bogus" in out, out
     got = verify(rrd)
 
+    # every truth and every sheet, each at its own sim time, though the recording has the
+    # controller's messages WORLD_LAG_S ahead of them in log-time order
     robots = got["/world/robots"]
-    n_frames = len(robots["Points2D:positions"])
-    assert 55 <= n_frames <= 65, n_frames  # ~30 Hz of sim time over 2 s, not one per tick
+    truth_t = sorted(m.t for k, m in msgs if k.endswith("world/truth"))
+    sheet_t = sorted(m.t for k, m in msgs if k.endswith("world/sheet"))
+    assert len(robots["Points2D:positions"]) == len(truth_t) == ticks
+    assert sorted(sim_times(robots)) == pytest.approx(truth_t)
+    assert sorted(sim_times(got["/world/sheet"])) == pytest.approx(sheet_t) and len(sheet_t) == ticks // 10
+    k = sim_times(robots).index(1.0)  # tick 100: the robots of that tick, at that tick
+    np.testing.assert_allclose(robots["Points2D:positions"][k][0], [-1.0 + 0.01 * 100, -1.0], atol=1e-5)
     assert robots["Points2D:radii"][0] == pytest.approx([0.175])  # paper-s1 d_r / 2 from the metadata
-    assert robots["sim_time"][-1] == pytest.approx((ticks - 1) * 0.01 * 1e9, abs=1e3)
-    np.testing.assert_allclose(robots["Points2D:positions"][-1][0], [-1.0 + 0.01 * (ticks - 1), -1.0], atol=1e-5)
+
+    n_status = len(got["/plots/errors"]["Scalars:scalars"])
+    assert 55 <= n_status <= 65, n_status  # status at 30 Hz of sim time over 2 s, not one per tick
     sc = load_scenario("paper-s1")
     P_T = target_configuration(sc.P_d, sc.s_d, sc.theta_d)
     target_rows = got["/world/target"]
     np.testing.assert_allclose(target_rows["LineStrips2D:strips"][0][0][:4], P_T.T, atol=1e-5)
     assert len(target_rows["LineStrips2D:strips"]) == 2  # the scenario's, then the target message's
-    assert abs(len(got["/plots/errors"]["Scalars:scalars"]) - n_frames) <= 1  # status lands a message later
-    assert len(got["/world/sheet"]["LineStrips2D:strips"]) == ticks // 10  # every sheet message is a change
     assert got["/events"]["TextLog:text"] == [["done: t_max"]]
     assert len(got["/world/cbf/active"]["LineStrips2D:strips"][0]) == 3
+    np.testing.assert_allclose(got["/world/obstacles/d_min"]["Ellipses2D:half_sizes"][0], [[1.35, 1.35]] * 2)  # D_min
+
+    # the view opens on sim_time and plays from its first time, which is 0
+    assert min(min(sim_times(e)) for e in got.values() if e.get("sim_time")) == 0.0
+    panel = blueprint_of(rrd)["/time_panel"]
+    assert panel["TimePanelBlueprint:timeline"] == ["sim_time"]
+    assert panel["TimePanelBlueprint:play_state"] == [2]  # Playing (1 paused, 3 following: at the end)
 
 
 def test_register_adds_the_monitor_subcommand():
@@ -130,19 +169,27 @@ def test_bad_input_exits_2(tmp_path):
     assert proc.returncode == 2 and "no such file" in out, out
 
 
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 def test_live_monitor_during_a_run(tmp_path):
     ns = "t-mon-live"
     sc = scenario_variant(tmp_path, "paper-s1", t_max=3.0)
     rrd = tmp_path / "x.rrd"
-    up = Up(str(sc), out=tmp_path / "run", ns=ns)
-    mon = None
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    # Started first, it connects once the stack listens; the world does not wait for it.
+    # Realtime: a lockstep stack's real-time processes keep an ordinary process off the CPU
+    # for most of a run (a few frames in a 3 s run), which is not what this test is about.
+    mon = monitor("--save", str(rrd), "--ns", ns, "--connect", endpoint, "--scenario", str(sc))
+    up = Up(str(sc), "--realtime", "--port", str(port), out=tmp_path / "run", ns=ns)
     try:
-        port = up.port()
-        endpoint = f"tcp/127.0.0.1:{port}"
-        mon = monitor("--save", str(rrd), "--ns", ns, "--connect", endpoint, "--scenario", str(sc))
-        t0 = time.monotonic()
         with Bus("t-mon-watch", ns, connect=[endpoint]) as bus:
-            assert bus.watch_alive("monitor").wait_for(["monitor"], timeout=30), "no alive/monitor token"
+            assert bus.watch_alive("monitor").wait_for(["monitor"], timeout=60), "no alive/monitor token"
+        t0 = time.monotonic()  # it draws nothing before its token
         rc, summary = up.wait(timeout=180)
         assert summary["t_end"] == pytest.approx(3.0)
         mon.send_signal(signal.SIGINT)
@@ -152,20 +199,21 @@ def test_live_monitor_during_a_run(tmp_path):
         assert "event=stop" in out, out
     finally:
         up.close()
-        if mon is not None and mon.poll() is None:
+        if mon.poll() is None:
             mon.kill()
             mon.wait(timeout=10)
-    assert mon is not None and not alive(mon.pid)
-    # It joins a run already under way (the world does not wait for it): it sees the end.
-    t = check_live_rrd(verify(rrd), t_end=3.0)
+    assert not alive(mon.pid)
+    got = verify(rrd)
+    t = check_live_rrd(got, t_end=3.0)  # it sees the run to its end
     assert len(t) <= 31 * wall_s + 5  # display rate (30 Hz wall), not the 100 Hz tick rate
+    assert blueprint_of(rrd)["/time_panel"]["TimePanelBlueprint:play_state"] == [3]  # live: following
 
 
 def check_live_rrd(got: dict, t_end: float) -> np.ndarray:
     robots = got["/world/robots"]
     t = np.array(robots["sim_time"]) / 1e9
     assert t[-1] == pytest.approx(t_end, abs=0.05), t[-5:]  # saw the run to its end
-    assert len(t) >= 5 and np.all(np.diff(t) > 0)
+    assert len(t) >= 5 and np.all(np.diff(t) > 0)  # in order, each truth once
     assert robots["Points2D:radii"][0] == pytest.approx([0.175])
     assert len(robots["Points2D:positions"][-1]) == 4
     status_t = np.array(got["/plots/errors"]["sim_time"]) / 1e9
@@ -176,7 +224,8 @@ def check_live_rrd(got: dict, t_end: float) -> np.ndarray:
 
 
 def test_monitor_as_a_stack_service_sees_the_whole_run(tmp_path):
-    """How `flexform up --monitor` will run it: a node of the stack, which the world waits for."""
+    """How `flexform up --monitor` will run it: a node of the stack, which the world waits for.
+    Then the run's recording through --from: its .rrd holds every truth and sheet recorded."""
     sc = scenario_variant(tmp_path, "paper-s1", t_max=2.0)
     rrd = tmp_path / "s.rrd"
     text = (ROOT / "deploy" / "stacks" / "default.toml").read_text().replace('scenario = "paper-s1"', f'scenario = "{sc}"')
@@ -192,3 +241,20 @@ def test_monitor_as_a_stack_service_sees_the_whole_run(tmp_path):
     assert t[0] < 0.2, t[:5]  # there from the first ticks: robots still at the start formation
     np.testing.assert_allclose(got["/world/robots"]["Points2D:positions"][0], load_scenario(str(sc)).start.T,
                                atol=0.05)
+
+    from mcap.reader import make_reader
+
+    recorded = {"world/truth": [], "world/sheet": []}
+    with open(tmp_path / "run" / "recording.mcap", "rb") as f:
+        for _, channel, m in make_reader(f).iter_messages():
+            for key, times in recorded.items():
+                if channel.topic.endswith(key):
+                    times.append(json.loads(m.data)["t"])
+    assert len(recorded["world/truth"]) >= 200 and recorded["world/sheet"], {k: len(v) for k, v in recorded.items()}
+    from_rrd = tmp_path / "from.rrd"
+    proc = monitor("--from", str(tmp_path / "run"), "--save", str(from_rrd))
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    got = verify(from_rrd)
+    assert sorted(sim_times(got["/world/robots"])) == pytest.approx(sorted(recorded["world/truth"]))
+    assert sorted(sim_times(got["/world/sheet"])) == pytest.approx(sorted(recorded["world/sheet"]))
