@@ -232,6 +232,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     print(f"summary.json: DISAGREES on {len(lines)} of {n} fields:")
     for line in lines:
         print(f"  {line}")
+    acc = recording_account(src)
+    if acc is not None and acc["missing"]:
+        print(f"  (the recording lost {sum(acc['missing'].values())} messages, per key in summary.json "
+              f"recording.missing: what it lacks, the report cannot count)")
     return EXIT_DISAGREE
 
 
