@@ -38,6 +38,7 @@ import numpy as np
 
 from common.config import Scenario, load_scenario
 from services.controller.core import Controller
+from tools.bench import cpu_model
 from tools.sim import run_sim, true_obstacles
 
 THRESHOLDS = (1e-6, 1e-5, 1e-3)
@@ -176,16 +177,6 @@ def table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.backend_agreement", description=__doc__.split("\n\n")[0])
     ap.add_argument("scenes", nargs="+", metavar="SCENE", help="scenario names (deploy/scenarios) or paths")
@@ -211,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         from importlib.metadata import version
 
-        meta = {"date": time.strftime("%Y-%m-%d"), "cpu": cpu_model(), "python": platform.python_version(),
+        meta = {"date": time.strftime("%Y-%m-%d"), "cpu": cpu_model() or "unknown", "python": platform.python_version(),
                 **{pkg: version(pkg) for pkg in ("cvxpy", "clarabel", "daqp")},
                 "command": "python -m tools.backend_agreement " + " ".join(argv if argv is not None else sys.argv[1:])}
         Path(args.json).write_text(json.dumps({"meta": meta, "scenes": records}, indent=2) + "\n")

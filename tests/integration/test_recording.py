@@ -54,6 +54,17 @@ def run_with_recorder(tmp_path: Path, t_max: float, ns: str, up_args=()):
     return up, sc, stack
 
 
+def wait_recorded(up: Up, run: Path, n: int, timeout: float = 60.0) -> None:
+    """Until the recorder's stats say it has written more than n messages (or timeout)."""
+    up.wait_log(r"event=ready service=controller", 90)
+    stats = run / "stats" / "recorder.json"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if stats.exists() and json.loads(stats.read_text()).get("written", 0) > n:
+            return
+        time.sleep(0.05)
+
+
 def per_tick_keys(ns: str, n: int) -> set[str]:
     T = Topics(ns)
     keys = {T.clock(), T.detections(), T.truth(), T.sheet(), T.tracks(), T.status()}
@@ -194,13 +205,7 @@ def test_kill_9_of_the_recorder_loses_at_most_a_second(tmp_path):
     up, sc, stack = run_with_recorder(tmp_path, 15.0, "t-rec-kill")
     run = tmp_path / "run"
     try:
-        up.wait_log(r"event=ready service=controller", 90)
-        stats = run / "stats" / "recorder.json"
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # well into the run: the recorder has written a few seconds
-            if stats.exists() and json.loads(stats.read_text()).get("written", 0) > 2500:
-                break
-            time.sleep(0.05)
+        wait_recorded(up, run, 2500)  # well into the run: the recorder has written a few seconds
         # The stats file is written right after a flush: kill at a random phase of the flush period.
         phase = time.monotonic() + random.uniform(0.0, 1.0)
         while time.monotonic() < phase:
@@ -260,13 +265,7 @@ def test_a_busy_machine_and_a_recorder_paused_3_s_lose_nothing_silently(tmp_path
         up, sc, stack = run_with_recorder(tmp_path, 10.0, "t-rec-busy")
         run = tmp_path / "run"
         try:
-            up.wait_log(r"event=ready service=controller", 90)
-            stats = run / "stats" / "recorder.json"
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline:  # well into the run
-                if stats.exists() and json.loads(stats.read_text()).get("written", 0) > 3000:
-                    break
-                time.sleep(0.05)
+            wait_recorded(up, run, 3000)  # well into the run
             victim = up.pid("recorder")
             os.kill(victim, signal.SIGSTOP)
             try:

@@ -74,13 +74,16 @@ def test_lockstep_is_deterministic(tmp_path):
 
 
 def test_realtime_keeps_wall_clock_pace(tmp_path):
-    rc, s, _ = run_up("paper-s1", "--realtime", out=tmp_path / "run", ns="t-rt")
-    assert s["mode"] == "realtime" and s["reached"] and safe(s), s
+    """15 s of paper-s1 in realtime (realtime runs to the target: test_faults_stack's jitter
+    run and test_chaos's realtime rows)."""
+    sc = scenario_variant(tmp_path, "paper-s1", t_max=15.0)
+    rc, s, _ = run_up(str(sc), "--realtime", out=tmp_path / "run", ns="t-rt")
+    assert s["mode"] == "realtime" and s["t_end"] == pytest.approx(15.0, abs=0.02) and safe(s), s
     assert 0.95 <= s["stack"]["realtime_factor"] <= 1.05
     assert s["stack"]["state_to_cmd_ms"]["p50"] is not None
     assert "deadline_misses" in s["stack"]
     late = s["stack"]["tick_start_late_ms"]  # the world's pacing, the whole run
-    assert late["n"] > 3000 and 0 <= late["p50"] <= late["p99"] <= late["max"]
+    assert late["n"] > 1400 and 0 <= late["p50"] <= late["p99"] <= late["max"]
 
 
 @pytest.mark.parametrize("victim", ["driver-2", "controller", "tracker"])

@@ -42,13 +42,15 @@ def test_backends_agree_on_random_states(form, backend):
     assert n_active > 50  # the sample exercises active constraints, not just the box
 
 
-def test_backends_agree_on_every_tick_of_paper_s1():
+def test_backends_agree_on_every_4th_tick_of_paper_s1():
+    """prob.solve's backend against DAQP's run (every tick of it is cvxpy-param's test,
+    tests/unit/test_qp_param.py; every 4th here keeps make test short)."""
     sc = load_scenario("paper-s1")
     res = run_sim(sc, backend="daqp")
     tr = res.trajectory
     cvx = Controller(sc, backend="cvxpy")
     worst = 0.0
-    for k in range(len(tr["t"])):
+    for k in range(0, len(tr["t"]), 4):
         U, d = cvx.filter(tr["P"][k], tr["Pdot"][k], tr["U_f"][k], true_obstacles(sc, tr["t"][k]))
         tol = SLACK_TOL if (d.fallback or tr["fallback"][k]) else HARD_TOL
         err = float(np.max(np.abs(U - tr["U"][k])))

@@ -23,7 +23,7 @@ def test_no_cbf_reaches_but_obstacle_enters_the_formation(tmp_path):
 
 
 @pytest.mark.parametrize("scenario", ["paper-s1", "paper-s2"])
-@pytest.mark.parametrize("backend", ["cvxpy", "daqp"])
+@pytest.mark.parametrize("backend", ["cvxpy-param", "daqp"])
 def test_sound_form_safe_and_reached(tmp_path, scenario, backend):
     rc, s = sim(tmp_path, scenario, "--backend", backend)
     assert s["form"] == "sound" and s["backend"] == backend and s["mode"] == "sim"
