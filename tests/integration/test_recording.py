@@ -83,12 +83,19 @@ def report(src: Path, out: Path, figures: bool = False) -> dict:
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
+    """A short run with one core kept busy by another process the whole time (issue 17: the
+    recording must still be complete, and the report agree with the summary)."""
     tmp = tmp_path_factory.mktemp("recorded")
-    up, sc, stack = run_with_recorder(tmp, 3.0, "t-rec")
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
-        rc, s = up.wait(180)
+        up, sc, stack = run_with_recorder(tmp, 3.0, "t-rec")
+        try:
+            rc, s = up.wait(180)
+        finally:
+            up.close()
     finally:
-        up.close()
+        hog.kill()
+        hog.wait()
     return tmp / "run", s, sc, stack
 
 
