@@ -560,7 +560,7 @@ class Books:
             "n_robots": self.sc.n,
             "form": self.sc.cbf.form,
             "cbf": self.sc.cbf.enabled,
-            "backend": _arg(sup, "controller", "--backend", "cvxpy-param"),
+            "backend": _arg(sup, "controller", "--backend", "daqp"),
             "seed": sup.seed,
             "dt": self.sc.dt,
             "t_max": self.sc.t_max,

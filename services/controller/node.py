@@ -39,7 +39,7 @@ from common.node import (
 from services.controller.cbf_rows import Obstacles
 from services.controller.control_status import ControlStatus
 from services.controller.core import Controller
-from services.controller.qp import BACKENDS, DEFAULT_BACKEND
+from services.controller.qp import BACKENDS
 
 SERVICE = "controller"
 HISTORY = 256  # ticks of sent commands kept, to predict stale states
@@ -112,7 +112,8 @@ def obstacles_from_tracks(msg: Tracks | None, extra_s: float) -> Obstacles:
 
 def main(argv: list[str] | None = None) -> int:
     p = node_parser(SERVICE)
-    p.add_argument("--backend", choices=tuple(BACKENDS), default=DEFAULT_BACKEND)
+    p.add_argument("--backend", choices=tuple(BACKENDS), default="daqp",
+                   help="QP backend (default daqp in the stack until cvxpy-param handles pinned robots fast)")
     p.add_argument("--form", choices=("paper", "sound"))
     p.add_argument("--cmd-timeout", type=int, default=6, help="the drivers' watchdog, in control periods")
     args = p.parse_args(argv)
