@@ -213,7 +213,9 @@ def check_live_rrd(got: dict, t_end: float) -> np.ndarray:
     robots = got["/world/robots"]
     t = np.array(robots["sim_time"]) / 1e9
     assert t[-1] == pytest.approx(t_end, abs=0.05), t[-5:]  # saw the run to its end
-    assert len(t) >= 5 and np.all(np.diff(t) > 0)  # in order, each truth once
+    # in order, each truth once; a few frames: in a lockstep run a live monitor at normal
+    # priority gets little CPU (seen: 4 frames over a 2 s run in CI), the whole run is --from's
+    assert len(t) >= 3 and np.all(np.diff(t) > 0)
     assert robots["Points2D:radii"][0] == pytest.approx([0.175])
     assert len(robots["Points2D:positions"][-1]) == 4
     status_t = np.array(got["/plots/errors"]["sim_time"]) / 1e9
