@@ -233,7 +233,11 @@ def test_monitor_as_a_stack_service_sees_the_whole_run(tmp_path):
     text = (ROOT / "deploy" / "stacks" / "default.toml").read_text().replace('scenario = "paper-s1"', f'scenario = "{sc}"')
     stack = tmp_path / "with-monitor.toml"
     stack.write_text(text + f'\n[[process]]\nname = "monitor"\nmodule = "tools.monitor"\n'
-                            f'args = ["--save", "{rrd}"]\nrestart = "never"\n')
+                            f'args = ["--save", "{rrd}"]\nrestart = "never"\n'
+                            # like the recorder: below the chain, above what else runs (a normal-
+                            # priority monitor gets ~5 % of the CPU in a lockstep run: seen in CI,
+                            # its first frame at 0.28 s sim)
+                            f'rt_priority = 1\n')
     rc, summary, up = run_up(str(stack), out=tmp_path / "run", ns="t-mon-stack", timeout=180)
     assert summary["t_end"] == pytest.approx(2.0)
     assert re.search(r"event=stopped service=monitor pid=\d+ code=0", up.log()), up.log()
