@@ -121,9 +121,17 @@ def main(args: argparse.Namespace) -> int:
     (out / "faults").mkdir(parents=True, exist_ok=True)
     plan = QUICK if args.quick else tuple((sc, d, k, None) for sc in SCENARIOS for d in DROPS for k in DELAYS)
     jobs = [(sc, drop, delay, t_max, out, args.seed) for sc, drop, delay, t_max in plan]
+    return run_matrix(args, jobs, lambda j: run_one(*j), row, markdown,
+                      lambda r: f"{r['scenario']} drop={r['drop']} delay={r['delay_ticks']}: "
+                                f"{r['why']} (rerun: {r['reproduce']})")
+
+
+def run_matrix(args, items, run, row, markdown, broken_line) -> int:
+    """Run items (args.jobs at a time), print a row per record and the table, write --json /
+    --md, say each run that broke an expectation; 1 if any did."""
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
         records = []
-        for rec in pool.map(lambda j: run_one(*j), jobs):
+        for rec in pool.map(run, items):
             records.append(rec)
             print(row(rec), flush=True)
     table = markdown(records)
@@ -134,8 +142,7 @@ def main(args: argparse.Namespace) -> int:
         Path(args.md).write_text(table + "\n")
     broken = [r for r in records if not r["as_expected"]]
     for r in broken:
-        sys.stderr.write(f"flexform chaos: {r['scenario']} drop={r['drop']} delay={r['delay_ticks']}: "
-                         f"{r['why']} (rerun: {r['reproduce']})\n")
+        sys.stderr.write(f"flexform chaos: {broken_line(r)}\n")
     return 1 if broken else 0
 
 
@@ -411,22 +418,8 @@ def main_realtime(args: argparse.Namespace) -> int:
         sys.stderr.write("flexform chaos: realtime runs are timing-sensitive; --jobs > 1 shares the CPUs\n")
     print(f"flexform chaos --realtime: {len(plan)} runs into {out} (load average "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())})", flush=True)
-    with ThreadPoolExecutor(max(1, args.jobs)) as pool:
-        records = []
-        for rec in pool.map(lambda p: run_one_rt(p, out), plan):
-            records.append(rec)
-            print(rt_row(rec), flush=True)
-    table = rt_markdown(records)
-    print("\n" + table)
-    if args.json:
-        Path(args.json).write_text(json.dumps(records, indent=2) + "\n")
-    if args.md:
-        Path(args.md).write_text(table + "\n")
-    broken = [r for r in records if not r["as_expected"]]
-    for r in broken:
-        sys.stderr.write(f"flexform chaos: {r['label']}: {r['why']} (rerun: {r['reproduce']}; "
-                         f"logs: {r['run_dir']})\n")
-    return 1 if broken else 0
+    return run_matrix(args, plan, lambda p: run_one_rt(p, out), rt_row, rt_markdown,
+                      lambda r: f"{r['label']}: {r['why']} (rerun: {r['reproduce']}; logs: {r['run_dir']})")
 
 
 def run_one_rt(item: dict, out: Path) -> dict:
