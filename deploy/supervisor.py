@@ -355,19 +355,14 @@ class Supervisor:
     def _recording_account(self) -> dict | None:
         """What the recording holds against what every process published (services.recorder.
         ledger), with how late the recorder got its messages; None when nothing recorded."""
-        from services.recorder.core import segments
-        from services.recorder.ledger import account, read_ledgers, recorded_counts
+        from services.recorder.ledger import account_run
 
         if not any(c.spec.name == "recorder" for c in self.children):
             return None
-        try:
-            files = segments(self.run_dir)
-        except FileNotFoundError:
-            files = []
         processes = [(c.name, pid) for c in self.children for pid in c.pids] + [("supervisor", os.getpid())]
-        out = account(read_ledgers(self.run_dir), recorded_counts(files), processes)
+        out = account_run(self.run_dir, processes)
         rec = read_stats(self.run_dir).get("recorder", {})
-        out.update(segments=len(files), arrival_lag_ms=rec.get("arrival_lag_ms"),
+        out.update(arrival_lag_ms=rec.get("arrival_lag_ms"),
                    queue_lag_ms=rec.get("queue_lag_ms"), most_queued=rec.get("most_queued"))
         return out
 

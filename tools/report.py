@@ -140,8 +140,7 @@ def disagreements(summary: dict, metrics: dict, fields: list[str]) -> list[str]:
 
 def recording_account(run_dir: Path) -> dict | None:
     """The run folder's account recomputed (ledgers against the segments); None without ledgers."""
-    from services.recorder.core import segments
-    from services.recorder.ledger import account, read_ledgers, recorded_counts
+    from services.recorder.ledger import account_run, read_ledgers
 
     ledgers = read_ledgers(run_dir)
     if not ledgers:
@@ -153,7 +152,7 @@ def recording_account(run_dir: Path) -> dict | None:
         processes += [(d["service"], d["pid"]) for d in ledgers if d["service"] == "supervisor"]
     except (OSError, ValueError, KeyError, TypeError):
         processes = [(d["service"], d["pid"]) for d in ledgers]
-    return account(ledgers, recorded_counts(segments(run_dir)), processes)
+    return account_run(run_dir, processes)
 
 
 ACCOUNT_FIELDS = ("complete", "published", "recorded", "missing", "surplus", "unchecked", "no_ledger")

@@ -60,6 +60,17 @@ def recorded_counts(files: Iterable[Path]) -> dict[str, int]:
     return out
 
 
+def account_run(run_dir: Path, processes: list[tuple[str, int]]) -> dict:
+    """account() of a run folder: its ledgers against its recording's segments (none: {})."""
+    from services.recorder.core import segments
+
+    try:
+        files = segments(run_dir)
+    except FileNotFoundError:
+        files = []
+    return {**account(read_ledgers(run_dir), recorded_counts(files), processes), "segments": len(files)}
+
+
 def account(ledgers: list[dict], recorded: dict[str, int], processes: list[tuple[str, int]]) -> dict:
     """summary.json's `recording` block.
 
