@@ -38,7 +38,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario)
     _check_scene(sc, args.allow_unsafe_start)
     res = run_sim(sc, backend=args.backend, form=args.form, cbf=not args.no_cbf, seed=args.seed,
-                  progress=not args.quiet)
+                  progress=not args.quiet, hold_s=args.hold)
     out = Path(args.out) if args.out else _default_run_dir(sc.name)
     write_outputs(res, out)
     print(result_table(res.summary))
@@ -138,6 +138,17 @@ def load_limit(text: str) -> float:
     return value
 
 
+def hold_seconds(text: str) -> float:
+    """--hold's S: a finite number of seconds >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a hold time (a finite number of seconds >= 0)")
+    return value
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from tools import bench
 
@@ -166,6 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="DIR", help="output folder (default runs/<scenario>-<timestamp>/)")
     s.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--hold", metavar="S", type=hold_seconds,
+                   help="end once the target is reached and held S seconds, as a stack run ends "
+                        "(default: run to t_max); campaigns use 1")
     s.add_argument("--allow-unsafe-start", action="store_true", help=UNSAFE_START_HELP)
     s.set_defaults(func=cmd_sim)
 
@@ -207,7 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-TOOLS = ("tools.monitor", "tools.replay", "tools.report", "tools.faults", "tools.chaos")  # modules with register(subparsers): their own subcommands
+TOOLS = ("tools.monitor", "tools.replay", "tools.report", "tools.faults", "tools.chaos",
+         "tools.campaign")  # modules with register(subparsers): their own subcommands
 
 
 def main(argv: list[str] | None = None) -> int:

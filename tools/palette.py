@@ -25,6 +25,8 @@ ROWS = {"agent_agent": (255, 150, 0), "agent_obstacle": (230, 30, 30),
         "virtual_obstacle": (200, 0, 200), "overstretch": (30, 110, 255)}
 ERRORS = {"gamma": (31, 119, 180), "e_s": (255, 127, 14), "e_theta": (44, 160, 44),
           "|e_g|": (214, 39, 40)}
+# CBF forms (campaign figures): the sound rows, the paper's printed rows, no CBF
+FORMS = {"sound": (44, 160, 44), "paper": (255, 127, 14), "none": (127, 127, 127)}
 TIMING = {"qp_ms": (31, 119, 180), "tick_ms": (255, 127, 14)}
 
 

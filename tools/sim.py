@@ -17,12 +17,13 @@ import numpy as np
 from common.config import Scenario
 from common.metrics import RunMetrics, tick_stats
 from common.scene_check import target_problems
-from common.verdict import why_not_reached
+from common.verdict import HoldRule, why_not_reached
 from services.controller.cbf_rows import KINDS, Obstacles
 from services.controller.core import Controller
 
 SCHEMA_VERSION = 1
 FALLBACK_CODE = {"": 0, "slack": 1, "brake": 2}
+OBSTACLE_KINDS = ("agent_obstacle", "virtual_obstacle")
 
 
 def true_obstacles(sc: Scenario, t: float) -> Obstacles:
@@ -63,8 +64,11 @@ class Progress:
 
 
 def run_sim(sc: Scenario, *, backend: str = "cvxpy-param", form: str | None = None, cbf: bool = True,
-            seed: int | None = None, progress: bool = False) -> SimResult:
+            seed: int | None = None, progress: bool = False, hold_s: float | None = None) -> SimResult:
+    """Run sc to t_max, or (hold_s given) until the target has been reached and held hold_s,
+    the rule that ends a stack's run (common.verdict.HoldRule)."""
     seed = sc.seed if seed is None else seed
+    hold = None if hold_s is None else HoldRule(hold_s)
     ctrl = Controller(sc, backend=backend, form=form, cbf_enabled=cbf)
     rng = np.random.default_rng(seed)
     n, dt = sc.n, sc.dt
@@ -73,25 +77,30 @@ def run_sim(sc: Scenario, *, backend: str = "cvxpy-param", form: str | None = No
     Pdot = np.zeros_like(P)
     metrics = RunMetrics(sc)
     rec = {k: [] for k in ("t", "P", "Pdot", "U", "U_f", "gamma", "e_s", "e_theta", "e_g", "slack",
-                           "solve_ms", "tick_ms", "fallback", "infeasible", "n_active", "Q")}
+                           "solve_ms", "tick_ms", "fallback", "infeasible", "n_active", "obstacle_active", "Q", "reached")}
     rec.update({f"min_h_{k}": [] for k in KINDS})
     noise_amp = sc.noise * sc.alpha  # per robot, uniform per axis
     bar = Progress(steps, f"sim {sc.name}", progress)
     wall0 = time.perf_counter()
     diag = None
+    end_why = "t_max"
     for k in range(steps + 1):
         t = k * dt
         obs = true_obstacles(sc, t)
         U, diag = ctrl.step(P, Pdot, obs, t)
-        metrics.update(t, P, obs.p, obs.r, diag.reached)
         for key, val in (("t", t), ("P", P.copy()), ("Pdot", Pdot.copy()), ("U", U), ("U_f", diag.U_f),
                          ("gamma", diag.gamma), ("e_s", diag.e_s), ("e_theta", diag.e_theta),
                          ("e_g", diag.e_g), ("slack", diag.slack), ("solve_ms", diag.solve_ms),
                          ("tick_ms", diag.tick_ms), ("fallback", FALLBACK_CODE[diag.fallback]),
-                         ("infeasible", diag.infeasible), ("n_active", len(diag.active)), ("Q", obs.p)):
+                         ("infeasible", diag.infeasible), ("n_active", len(diag.active)),
+                         ("obstacle_active", any(a[0] in OBSTACLE_KINDS for a in diag.active)),
+                         ("Q", obs.p), ("reached", diag.reached)):
             rec[key].append(val)
         for kind in KINDS:
             rec[f"min_h_{kind}"].append(diag.min_h[kind])
+        if hold is not None and hold.take(t, diag.reached):
+            end_why = "held"
+            break
         if k == steps:
             break
         if noise_amp.any():
@@ -104,6 +113,11 @@ def run_sim(sc: Scenario, *, backend: str = "cvxpy-param", form: str | None = No
     bar.close()
     wall = time.perf_counter() - wall0
     traj = {k: np.asarray(v) for k, v in rec.items()}
+    # the books over the whole run at once: the same figures as tick by tick, for a fraction
+    # of the time (common.metrics.RunMetrics.update_many)
+    radii = np.array([o.radius for o in sc.obstacles], float)
+    metrics.update_many(traj["t"], traj["P"], traj["Q"].reshape(len(traj["t"]), 2, len(radii)), radii,
+                        traj["reached"])
     st = ctrl.stats
     target = target_problems(sc)
     summary = {
@@ -117,6 +131,8 @@ def run_sim(sc: Scenario, *, backend: str = "cvxpy-param", form: str | None = No
         "seed": seed,
         "dt": dt,
         "t_max": sc.t_max,
+        "end_t": round(float(traj["t"][-1]), 6),
+        "end_why": end_why,
         "reached": metrics.t_reached is not None,
         "t_reached": None if metrics.t_reached is None else round(metrics.t_reached, 4),
         "target_feasible": not target,
