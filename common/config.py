@@ -55,6 +55,9 @@ class CBF:
     eps_max: float = 1.0  # epsilon'(h') = eps_max * h'
     margin: float = 0.03  # sound form: keep this far inside the bounds [m]
     brake_fraction: float = 0.6  # sound form: share of alpha_i + alpha_j the barrier may count on
+    # sound form: the synchronized stop every robot could make at once (cbf_rows._stop_rows):
+    # rest within stop_time [s]; so no robot is faster than brake_fraction * alpha_i * stop_time
+    stop_time: float = 1.0
     # sound form, inside the margin band or past a bound: the row asks the gap to reopen at
     # restore_rate x depth [1/s], at most restore_speed [m/s], against an acceleration error of
     # up to accel_error per robot [m/s^2] (noise, a late command), so an excursion decays.
@@ -367,6 +370,7 @@ def parse_scenario(data: dict, source: str = "<scenario>", default_name: str = "
         "eps_max": {"lo": 0.0, "lo_open": True},
         "margin": {"lo": 0.0},
         "brake_fraction": {"lo": 0.0, "lo_open": True, "hi": 1.0},
+        "stop_time": {"lo": 0.0, "lo_open": True},
         "restore_rate": {"lo": 0.0, "lo_open": True},
         "restore_speed": {"lo": 0.0, "lo_open": True},
         "accel_error": {"lo": 0.0},

@@ -22,7 +22,7 @@ REACHED = (0, 150, 0)  # the t_reached marker
 
 # CBF row families (services.controller.cbf_rows.KINDS) and their plots
 ROWS = {"agent_agent": (255, 150, 0), "agent_obstacle": (230, 30, 30),
-        "virtual_obstacle": (200, 0, 200), "overstretch": (30, 110, 255)}
+        "virtual_obstacle": (200, 0, 200), "overstretch": (30, 110, 255), "speed": (0, 160, 160)}
 ERRORS = {"gamma": (31, 119, 180), "e_s": (255, 127, 14), "e_theta": (44, 160, 44),
           "|e_g|": (214, 39, 40)}
 # CBF forms (campaign figures): the sound rows, the paper's printed rows, no CBF

@@ -35,7 +35,7 @@ from common.object_model import braking_authority, edge_weights, virtual_fractio
 __all__ = ["BIG", "KINDS", "Obstacles", "RowBuilder", "nearest", "virtual_fractions"]
 
 BIG = 1e6  # right-hand side of an unused row
-KINDS = ("agent_agent", "agent_obstacle", "virtual_obstacle", "overstretch")
+KINDS = ("agent_agent", "agent_obstacle", "virtual_obstacle", "overstretch", "speed")
 
 
 @dataclass(frozen=True)
@@ -85,8 +85,10 @@ class RowBuilder:
         self.n_virtual = V
         self.virtual = Wv
 
-        # Row blocks in order: agent_agent (K), agent_obstacle (N*M), virtual_obstacle (V*M), overstretch (K)
-        sizes = [K, n * M, V * M, K]
+        # Row blocks in order: agent_agent (K), agent_obstacle (N*M), virtual_obstacle (V*M),
+        # overstretch (K), speed (2N, sound form only: robot i's x then y axis, see _stop_rows)
+        self.sound = cbf.form == "sound"
+        sizes = [K, n * M, V * M, K, 2 * n if self.sound else 0]
         self.slices = {}
         start = 0
         for kind, size in zip(KINDS, sizes, strict=True):
@@ -115,6 +117,9 @@ class RowBuilder:
         Mx[rows, I] = 1.0
         Mx[rows, J] = -1.0
         labels += [("overstretch", int(i), int(j)) for i, j in zip(I, J, strict=True)]
+        rows = s["speed"].start + np.arange(sizes[4])
+        Mx[rows, np.tile(np.arange(n), 2)[: sizes[4]]] = 1.0
+        labels += [("speed", int(i), axis) for axis in (0, 1) for i in range(n)][: sizes[4]]
         self.M, self.O, self.labels = Mx, O, labels
         self.obstacle_row = O.any(axis=1)
         self.stretch = np.zeros(R, bool)
@@ -130,7 +135,11 @@ class RowBuilder:
         self.a_sound = self.a_paper * cbf.brake_fraction
         self.MT, self.OT = Mx.T.copy(), O.T.copy()
         self._A = np.zeros((R, 2 * n))
-        self.kind_index = np.repeat(np.arange(4), sizes)
+        self.kind_index = np.repeat(np.arange(len(KINDS)), sizes)
+        # the synchronized stop (see _stop_rows): every robot brakes to rest in stop_time
+        self.stop_time = cbf.stop_time
+        self.v_cap = np.tile(cbf.brake_fraction * self.alpha * cbf.stop_time, 2)  # per speed row
+        self.speed_axis = np.repeat([0, 1], n)[: sizes[4]]
 
         # Per-tick constants and buffers, so a tick allocates and computes only what changes.
         # Each precomputed product has the same operands in the same order as the formula
@@ -220,12 +229,51 @@ class RowBuilder:
             v_t2 = np.maximum(sq[2] + sq[3] - v_r * v_r, 0.0)
             c, b, h = self._sound_rows(d, nxy, v_r, v_t2, D,
                                        None if a_paper is None else a_paper * self.cbf.brake_fraction)
+        if self.sound:
+            self._stop_rows(X, Xdot, D, c, b, h)
         np.minimum(b, BIG, out=b)
         np.maximum(b, -BIG, out=b)
         if unused is not None:
             c[:, unused], b[unused], h[unused], d[unused] = 0.0, BIG, np.inf, np.nan
         np.multiply(c.T[:, :, None], self._M3, out=self._A3)  # A = [c_x * M, c_y * M]
         return self._A, b, h, d, (c[0], c[1])
+
+    def _stop_rows(self, X, Xdot, D, c, b, h) -> None:
+        """The sound form's overstretch and speed rows, in place: safe under one stop for all.
+
+        The synchronized stop: every robot brakes along its own velocity to rest in the same
+        time T = stop_time, U_i = -v_i / T. Every pair's relative velocity then falls to zero
+        along itself, so the pair comes to rest at E = X + Xdot T/2, and stays on the segment
+        from X to E. Overstretch: h = D_max - margin - |E| >= 0, the rest point inside the
+        bound; hdot = -n_E^T (Xdot + U_rel T/2) >= -eps h (cbf.eps: at rest, h = 1 m lets a
+        pair accelerate apart at 2 eps h / T = 6 m/s^2, so the row binds only near the bound; the
+        paper's eps' = 1 would bind at 2 m/s^2 everywhere). Under the stop, E is fixed (hdot
+        = 0): one input meets every overstretch row at once, whatever the formation's spin
+        (the pairwise braking rows assumed each pair had a share of the robots' authority to
+        itself; a fast-spinning formation needs its authority to turn, v_t^2/d of it, and
+        those rows went infeasible together: campaign scene 18, docs/campaign.md).
+        Speed: |v_i,axis| <= v_cap = brake_fraction alpha_i T, so the stop is inside the box
+        (at most brake_fraction alpha_i); h = v_cap - |v|, sign(v) U <= eps h (the stop meets
+        it too). Inside the margin band or past the bound the overstretch row restores, as
+        the pairwise rows do (hdot >= v_ret).
+        """
+        st, sp, T = self.slices["overstretch"], self.slices["speed"], self.stop_time
+        E = X[:, st] + Xdot[:, st] * (0.5 * T)
+        e = np.maximum(np.hypot(E[0], E[1]), 1e-9)
+        nE = E / e
+        hs = D[st] - self.cbf.margin - e
+        v_ret = np.minimum(self.cbf.restore_rate * np.maximum(-hs, 0.0), self.cbf.restore_speed)
+        ndot = nE[0] * Xdot[0, st] + nE[1] * Xdot[1, st]
+        b[st] = np.where(hs > 0, self.cbf.eps * hs, -v_ret) - ndot - self._w_err[st] * (0.5 * T)
+        c[:, st] = nE * (0.5 * T)
+        h[st] = hs
+        axis = self.speed_axis
+        v = np.where(axis == 0, Xdot[0, sp], Xdot[1, sp])
+        sgn = np.sign(v)
+        hv = self.v_cap - np.abs(v)
+        b[sp] = np.maximum(self.eps[sp] * hv, -self.v_cap / T)
+        c[0, sp], c[1, sp] = np.where(axis == 0, sgn, 0.0), np.where(axis == 1, sgn, 0.0)
+        h[sp] = hv
 
     def _paper_rows(self, d, nxy, v_r, D, a=None):
         """Rows (29) and (34) as printed (eqs 36-39); sgn = +1 collision, -1 overstretch."""

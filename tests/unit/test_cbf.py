@@ -109,15 +109,51 @@ def spinning_pair():
     return P0, V0, push((0, 0), (0, 0), (0, 0))
 
 
-def test_overstretch_under_rotation_sound_holds_paper_breaks():
+def test_overstretch_under_rotation_paper_breaks():
     """The paper's row (34) drops -v_r v_t^2 of the exact derivative: under rotation it lets
-    the pair pass D_max; the sound row (with the centripetal term) holds it."""
+    the pair pass D_max."""
     P0, V0, U_f = spinning_pair()
     d01 = lambda Ps: np.hypot(*(Ps[:, :, 0] - Ps[:, :, 1]).T)  # noqa: E731
-    sound, _ = run(ctrl_for("sound"), P0, V0, U_f, T=3.0)
-    assert d01(sound).max() <= 5.0 + TOL
     paper, _ = run(ctrl_for("paper"), P0, V0, U_f, T=3.0)
     assert d01(paper).max() > 5.0 + 0.1  # measured: 5.87 m
+
+
+def _inside_stop_set(ctrl, rng, n):
+    """Random P, Pdot inside the sound form's safe set: every pair within [D_min + 0.1,
+    D_max - margin] and at rest after the common stop within D_max - margin, every robot
+    under the speed cap, every collision barrier positive."""
+    cbf, I, J = ctrl.cbf, *np.triu_indices(n, 1)
+    cap = cbf.brake_fraction * 5.0 * cbf.stop_time
+    while True:
+        P, V = rng.uniform(-2.5, 2.5, (2, n)), rng.uniform(-cap, cap, (2, n))
+        X, Xd = P[:, I] - P[:, J], V[:, I] - V[:, J]
+        d, E = np.hypot(*X), np.hypot(*(X + Xd * cbf.stop_time / 2))
+        _, _, h, _, _ = ctrl.rows.build(P, V, Obstacles.empty())
+        if (max(d.max(), E.max()) < cbf.d_max - cbf.margin and d.min() > cbf.d_min_agent + 0.1
+                and (h[ctrl.rows.slices["agent_agent"]] > 0).all()):
+            return P, V
+
+
+@pytest.mark.parametrize("n", [3, 4, 5, 6])
+def test_sound_pairs_stay_in_bounds_from_any_safe_state_whatever_the_push(n):
+    """From 30 random states inside the sound form's safe set (spinning, separating, closing),
+    a random constant push of up to 8 m/s^2 per axis on every robot: no pair passes D_max or
+    D_min, and the hard QP is never infeasible (the common stop meets every pair row at
+    once; before it, campaign scene 18's spinning formation went infeasible and 0.16 m past
+    D_max)."""
+    rng = np.random.default_rng(n)
+    base = [[2 * np.cos(a), 2 * np.sin(a)] for a in np.linspace(0, 2 * np.pi, n, endpoint=False)]
+    sc = make_scenario(robots={"start": base, "alpha": 5.0, "diameter": 0.35},
+                       target={"vertices": base, "centroid": [0.0, 0.0]})
+    I, J = np.triu_indices(n, 1)
+    for _ in range(30):
+        ctrl = Controller(sc, backend="daqp", form="sound")
+        P, V = _inside_stop_set(ctrl, rng, n)
+        U_f = rng.uniform(-8, 8, (2, n))
+        Ps, diags = run(ctrl, P, V, lambda *_: U_f, T=3.0)
+        d = np.hypot(*(Ps[:, :, I] - Ps[:, :, J]).transpose(1, 0, 2))
+        assert d.max() <= 5.0 + TOL and d.min() >= 1.35 - TOL
+        assert not any(dg.infeasible for dg in diags)
 
 
 def test_inactive_rows_return_clipped_nominal():

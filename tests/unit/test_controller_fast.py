@@ -86,6 +86,23 @@ def reference_rows(rb: RowBuilder, P, Pdot, ob: Obstacles):
     D_obs = np.maximum(cbf.d_min_obstacle, ob.r + rb.d_r / 2) + (0.0 if ob.inflate is None else ob.inflate)
     rows = []
     for kind, i, j in rb.labels:
+        if kind == "speed":  # |v_i,axis| <= v_cap = brake_fraction alpha_i T: sign(v) U <= eps h
+            v, T = Pdot[j, i], cbf.stop_time
+            cap = cbf.brake_fraction * alpha[i] * T
+            c = np.zeros(2)
+            c[j] = np.sign(v)
+            rows.append((c[0], c[1], max(cbf.eps * (cap - abs(v)), -cap / T), cap - abs(v)))
+            continue
+        if kind == "overstretch" and cbf.form == "sound":  # the rest point of the common stop
+            x, xd, T = P[:, i] - P[:, j], Pdot[:, i] - Pdot[:, j], cbf.stop_time
+            E = x + xd * T / 2
+            nE = E / max(np.hypot(*E), 1e-9)
+            h = cbf.d_max - cbf.margin - np.hypot(*E)
+            v_ret = min(cbf.restore_rate * max(-h, 0.0), cbf.restore_speed)
+            # hdot = -nE^T (xd + U_rel T/2) >= -eps h (or >= v_ret inside the band), w: noise
+            b = (cbf.eps * h if h > 0 else -v_ret) - nE @ xd - 2 * cbf.accel_error * T / 2
+            rows.append((nE[0] * T / 2, nE[1] * T / 2, b, h))
+            continue
         if kind in ("agent_agent", "overstretch"):
             x, xd, a = P[:, i] - P[:, j], Pdot[:, i] - Pdot[:, j], alpha[i] + alpha[j]
             D = cbf.d_max if kind == "overstretch" else cbf.d_min_agent

@@ -165,7 +165,7 @@ def test_draw_logs_every_stream_at_its_sim_time(logged):
     assert rows(out["/plots/min_h/agent_agent"], "Scalars:scalars")[-1] == pytest.approx([0.75])
     assert "Scalars:scalars" not in out.get("/plots/min_h/virtual_obstacle", {})  # at the limit = no such rows
     # the active rows' legend: one row of each family active, in KINDS order
-    assert rows(out["/plots/active"], "Scalars:scalars")[-1] == [1.0 if k != "overstretch" else 0.0 for k in KINDS]
+    assert rows(out["/plots/active"], "Scalars:scalars")[-1] == [0.0 if k in ("overstretch", "speed") else 1.0 for k in KINDS]
     assert rows(out["/plots/active"], "SeriesLines:names")[0] == list(KINDS)
     assert rows(out["/plots/active"], "SeriesLines:colors")[0] == [rgba(palette.ROWS[k]) for k in KINDS]
     events = out["/events"]

@@ -1,6 +1,7 @@
 """The sound rows in discrete time: a pair held at its bound by a nominal input that keeps
-pushing past it settles, instead of chattering tick to tick (the opening side's gain
-a/sqrt(2a gap) is capped at 1/dt; cbf_rows._sound_rows)."""
+pushing past it settles, instead of chattering tick to tick (the collision rows' opening-side
+gain a/sqrt(2a gap) is capped at 1/dt, cbf_rows._sound_rows; the overstretch rows have no
+such gain, cbf_rows._stop_rows)."""
 
 import numpy as np
 import pytest
@@ -64,5 +65,9 @@ def input_jumps(cap: bool) -> int:
 
 
 def test_a_scene_held_at_d_max_does_not_chatter():
-    assert input_jumps(cap=True) == 0
-    assert input_jumps(cap=False) > 100  # measured: 833 over the whole 30 s run
+    """The sound overstretch rows are the common stop's (cbf_rows._stop_rows): no velocity gain
+    that grows near the bound, so nothing to cap. With the pairwise rows they replaced, the
+    uncapped run jumped on 833 ticks of 30 s. Measured now: one jump (1.36 m/s^2 at t = 0.08 s,
+    the start's transient), cap or not."""
+    assert input_jumps(cap=True) <= 1
+    assert input_jumps(cap=False) <= 1
