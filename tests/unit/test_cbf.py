@@ -150,7 +150,7 @@ def test_sound_pairs_stay_in_bounds_from_any_safe_state_whatever_the_push(n):
         ctrl = Controller(sc, backend="daqp", form="sound")
         P, V = _inside_stop_set(ctrl, rng, n)
         U_f = rng.uniform(-8, 8, (2, n))
-        Ps, diags = run(ctrl, P, V, lambda *_: U_f, T=3.0)
+        Ps, diags = run(ctrl, P, V, lambda *_, U_f=U_f: U_f, T=3.0)
         d = np.hypot(*(Ps[:, :, I] - Ps[:, :, J]).transpose(1, 0, 2))
         assert d.max() <= 5.0 + TOL and d.min() >= 1.35 - TOL
         assert not any(dg.infeasible for dg in diags)
