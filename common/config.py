@@ -119,6 +119,15 @@ class Sheet:
 
 
 @dataclass(frozen=True)
+class Planner:
+    """The nominal's way around obstacles (services/controller/detour.py); off: the paper's."""
+
+    detour: bool = False  # steer the centroid around obstacles instead of straight at g_d
+    clearance: float = 0.3  # [m] kept between the formation's disc and an obstacle's bound
+    replan_s: float = 0.5  # [s] at most this often, while the straight line is blocked
+
+
+@dataclass(frozen=True)
 class Sensors:
     detection_sigma: float = 0.0  # obstacle detection noise, std dev [m]
     miss_rate: float = 0.0  # probability a detection is missed
@@ -144,6 +153,7 @@ class Scenario:
     seed: int
     sheet: Sheet = field(default_factory=Sheet)
     sensors: Sensors = field(default_factory=Sensors)
+    planner: Planner = field(default_factory=Planner)
 
     @property
     def n(self) -> int:
@@ -416,12 +426,15 @@ def parse_scenario(data: dict, source: str = "<scenario>", default_name: str = "
     se = r.sub("sensors")
     sensors = _dataclass_from(se, Sensors, {"detection_sigma": {"lo": 0.0}, "miss_rate": {"lo": 0.0, "hi": 1.0}})
     se.check_unknown()
+    pl = r.sub("planner")
+    planner = _dataclass_from(pl, Planner, {"clearance": {"lo": 0.0}, "replan_s": {"lo": 0.0, "lo_open": True}})
+    pl.check_unknown()
     r.check_unknown()
 
     return Scenario(name=name, source=source, start=start, alpha=alpha, d_r=d_r, robot_mass=mass,
                     P_d=P_d, s_d=s_d, theta_d=theta_d, gains=gains, cbf=cbf,
                     obstacles=tuple(obstacles), dt=dt, t_max=t_max, noise=act_noise, seed=seed,
-                    sheet=sheet, sensors=sensors)
+                    sheet=sheet, sensors=sensors, planner=planner)
 
 
 def _check_footprint(source: str, start: np.ndarray, sheet: Sheet) -> None:

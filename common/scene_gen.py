@@ -46,6 +46,7 @@ DISTRIBUTION = {
     "noise": (0.0, 0.05),  # actuation noise, fraction of alpha, uniform
     "dt": (0.01, 0.03),  # one of the two, equally likely
     "t_max": 60.0,  # [s]
+    "detour": True,  # [planner] detour: the nominal steers around obstacles (controller/detour.py)
 }
 
 MAX_TRIES = 200  # rejection-sampling draws for one polygon / one obstacle
@@ -182,6 +183,7 @@ def scene_data(seed: int, k: int) -> dict:
                     "d_max": d_max},
             "obstacles": obstacles,
             "noise": {"actuation": _r1(rng.uniform(*D["noise"]))},
+            "planner": {"detour": D["detour"]},
         }
     raise RuntimeError(f"scene {k} of seed {seed}: no draw in {MAX_TRIES} fits the bounds")
 

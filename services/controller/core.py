@@ -21,6 +21,7 @@ from common.config import Scenario
 from common.formation import NominalController
 from common.object_model import virtual_weights
 from services.controller.cbf_rows import KINDS, Obstacles, RowBuilder
+from services.controller.detour import Detour
 from services.controller.qp import make_backend
 
 # reached (summary.json): gamma (eq 3) < 1e-3, |e_g| < 0.05 m, |e_s| < 0.01, |e_theta| < 0.01 rad
@@ -85,6 +86,8 @@ class Controller:
         self._kind_starts = np.array([st for _, st in present], dtype=np.intp)
         self.stats = {"ticks": 0, "infeasible": 0, "fallbacks": 0, "brakes": 0}
         self._pinned = False  # the QP's bounds pin an uncontrolled robot's input
+        pl = scenario.planner
+        self.detour = Detour(pl.clearance, pl.replan_s) if pl.detour else None
 
     def _pin_bounds(self, pinned: np.ndarray | None, U_pin: np.ndarray | None) -> None:
         """The QP's variable bounds: the box, with each pinned robot's input fixed at U_pin."""
@@ -121,6 +124,11 @@ class Controller:
         """
         t0 = time.perf_counter()
         U_f, err = self.nominal(P, Pdot)
+        if self.detour is not None and obstacles is not None and obstacles.m and np.isfinite(P).all():
+            # the centroid term -k1g (g - g_w) in place of -k1g (g - g_d) (detour.py)
+            g_d = self.nominal.g_d
+            g_w = self.detour.goal(t, P, g_d, obstacles.p, self.rows.obstacle_D(obstacles))
+            U_f = U_f + (self.nominal.gains.k1g * (g_w - g_d))[:, None]
         U, diag = self.filter(P, Pdot, U_f, obstacles, uncontrolled, uncertainty)
         diag.gamma, diag.e_s, diag.e_theta, diag.e_g = err.gamma, err.e_s, err.e_theta, err.e_g
         diag.tick_ms = (time.perf_counter() - t0) * 1e3
