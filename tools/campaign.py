@@ -109,11 +109,18 @@ def task_key(rec: dict) -> tuple:
 
 
 class Results:
-    """DIR/results.jsonl, appended one whole line per record, flushed at once."""
+    """DIR/results.jsonl, appended one whole line per record, flushed at once. Records of
+    class "error" (a run that raised: a bug) are dropped when the file is opened again, so
+    --resume runs them again."""
 
     def __init__(self, path: Path):
         self.path = path
-        self.records = read_results(path)
+        recs = read_results(path)
+        self.records = [r for r in recs if r.get("class") != "error"]
+        if len(self.records) < len(recs):
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in self.records))
+            tmp.replace(path)
         self.done = {task_key(r) for r in self.records}
         self._f = path.open("a")
 

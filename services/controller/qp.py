@@ -152,8 +152,11 @@ class DaqpQP:
         t0 = time.perf_counter()
         # A reused workspace (daqp.Model) saves ~5 us a tick over daqp.solve's setup.
         if self.model is None:
-            self.model = self.daqp.Model()
-            self.model.setup(self.H, -2.0 * u_f, A, self.upper, self.lower, self.sense)
+            model = self.daqp.Model()
+            flag, _ = model.setup(self.H, -2.0 * u_f, A, self.upper, self.lower, self.sense)
+            if flag < 0:  # e.g. a row 0 u <= b < 0 (the paper's rows at v_r = 0 past a bound)
+                return QPResult(False, None, f"daqp setup exitflag {flag}", (time.perf_counter() - t0) * 1e3)
+            self.model = model
         else:
             self.model.update(f=-2.0 * u_f, A=A, bupper=self.upper,
                               **({"blower": self.lower} if self._bounds_changed else {}))

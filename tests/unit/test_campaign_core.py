@@ -74,6 +74,11 @@ def test_the_results_file_drops_a_torn_line(tmp_path):
     assert p.read_bytes() == whole  # the torn tail is cut, the rest kept
     p.write_bytes(whole + b'{"scene": 2, "form": "sound", "through": "sim"}')  # no newline: torn too
     assert len(read_results(p)) == 2
+    with p.open("a") as f:  # a run that raised: dropped on reopening, so --resume runs it again
+        f.write(json.dumps({"scene": 3, "form": "paper", "through": "sim", "class": "error"}) + "\n")
+    again = Results(p)
+    again.close()
+    assert (3, "paper", "sim") not in again.done and len(read_results(p)) == 2
 
 
 def _rec(scene_k, form, cls, n=4, obstacles=2, t=20.0):

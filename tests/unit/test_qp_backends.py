@@ -76,3 +76,26 @@ def test_daqp_matches_cvxpy_on_the_states_of_a_turning_pentagon():
     assert du[worst] < HARD_TOL, (worst, du[worst])
     assert np.percentile(du[hard], 90) < 1e-10
     assert np.all(ls["infeasible"] == (tr["infeasible"] > 0))  # the same ticks need the slack re-solve
+
+
+
+
+def test_daqp_a_failed_setup_is_an_infeasible_tick_not_a_crash():
+    """DAQP's setup can itself report an infeasible problem (exitflag -1); that tick is then
+    infeasible (the slack path takes it), not a workspace left half set up. The QP is campaign
+    seed 1, scene 17's (paper form, N = 7) on the tick where this happened: before, the next
+    tick raised "Model has not been set up" (5 of the campaign's first 56 paper runs)."""
+    from pathlib import Path
+
+    from services.controller.qp import DaqpQP
+
+    d = np.load(Path(__file__).resolve().parent.parent / "data" / "daqp_setup_infeasible.npz")
+    A, b, u_f = d["A"], d["b"], d["u_f"]
+    n = u_f.size // 2
+    qp = DaqpQP(np.zeros((len(b), n)), np.full(n, 5.0), 1e3)
+    z = np.zeros(len(b))
+    assert not qp.solve(u_f, A, b, z, z).ok
+    loose = np.full(len(b), 1e3)
+    good = qp.solve(u_f, A, loose, z, z)  # the next tick: a fresh workspace, solved
+    assert good.ok and np.allclose(good.u, np.clip(u_f, -5, 5), atol=1e-9)
+    assert qp.solve_slack(u_f, A, b, z, z).ok
