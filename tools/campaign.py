@@ -315,6 +315,7 @@ def main(args: argparse.Namespace) -> int:
     scenes = prepare(out, args, forms)
     results = Results(out / RESULTS)
     t0 = time.monotonic()
+    before = len(results.records)
     try:
         if args.through == "stack":
             scenes = stack_sample(args, scenes)
@@ -331,7 +332,7 @@ def main(args: argparse.Namespace) -> int:
     wall = time.monotonic() - t0
     from tools.campaign_report import write_report
 
-    text = write_report(out, read_results(out / RESULTS), wall_s=wall)
+    text = write_report(out, read_results(out / RESULTS), wall_s=wall, runs_now=len(results.records) - before)
     print(text.split("\n## ", 2)[1].split("\n", 1)[1].strip() if "\n## " in text else text)
     print(f"wrote {out}/{RESULTS}, {out}/report.md and {out}/success.png ({wall:.0f} s)")
     sound = [r for r in results.records if r["form"] == "sound"]

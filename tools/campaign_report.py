@@ -149,7 +149,7 @@ def stack_lines(recs: list[dict]) -> list[str]:
     return lines
 
 
-def report_text(recs: list[dict], wall_s: float | None = None) -> str:
+def report_text(recs: list[dict], wall_s: float | None = None, runs_now: int | None = None) -> str:
     sim = [r for r in recs if r["through"] == "sim"]
     scenes = len({r["scene"] for r in sim})
     head = f"# Campaign: {scenes} scenes, {len(sim)} sim runs"
@@ -159,13 +159,14 @@ def report_text(recs: list[dict], wall_s: float | None = None) -> str:
     lines += ["", "## Classes", ""] + class_table(sim)
     lines += ["", "## Success by N", ""] + binned(sim, "n_robots", "N")
     lines += ["", "## Success by obstacle count", ""] + binned(sim, "n_obstacles", "obstacles")
+    lines += ["", "## Success by moving obstacle count", ""] + binned(sim, "n_moving", "moving")
     lines += ["", "## Failures of the sound form", ""] + failure_lines(sim)
     lines += stack_lines(recs)
     walls = [r["wall_s"] for r in sim if r.get("wall_s") is not None]
     if walls:
         lines += ["", f"Run wall time: {sum(walls):.0f} s in all, median {statistics.median(walls):.2f} s per run"
-                      + (f"; campaign wall time {wall_s:.0f} s ({len(sim) / wall_s * 60:.0f} runs/min)"
-                         if wall_s else "") + "."]
+                      + (f"; the last invocation ran {runs_now} runs in {wall_s:.0f} s "
+                         f"({runs_now / wall_s * 60:.0f} runs/min)" if wall_s and runs_now else "") + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -215,8 +216,8 @@ def success_figure(recs: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def write_report(out: Path, recs: list[dict], wall_s: float | None = None) -> str:
-    text = report_text(recs, wall_s)
+def write_report(out: Path, recs: list[dict], wall_s: float | None = None, runs_now: int | None = None) -> str:
+    text = report_text(recs, wall_s, runs_now)
     (out / "report.md").write_text(text)
     success_figure(recs, out / "success.png")
     return text

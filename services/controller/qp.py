@@ -135,8 +135,9 @@ class DaqpQP:
         self.upper_s = np.concatenate((box, np.full(R, INF), np.zeros(R)))
         self.lower_s = np.concatenate((-box, np.zeros(R), np.full(R, -INF)))
         self.sense_s = np.zeros(self.n + 2 * R, dtype=np.int32)
-        self.negI = -np.eye(R)
-        self.model = None
+        self.A_s = np.hstack((np.zeros((R, self.n)), -np.eye(R)))  # [A, -I]
+        self.f_s = np.concatenate((np.zeros(self.n), self.fs_slack))
+        self.model = self.model_s = None
         self.box = box
         self._bounds_changed = False
 
@@ -170,12 +171,23 @@ class DaqpQP:
 
     def solve_slack(self, u_f, A, b, c_x, c_y) -> QPResult:
         self.upper_s[self.n + self.R:] = b
-        Aaug = np.hstack((A, self.negI))
-        f = np.concatenate((-2.0 * u_f, self.fs_slack))
+        self.A_s[:, : self.n] = A
+        self.f_s[: self.n] = -2.0 * u_f
         t0 = time.perf_counter()
-        x, _, flag, _ = self.daqp.solve(self.Hs, f, Aaug, self.upper_s, self.lower_s, self.sense_s)
+        # one workspace for the relaxed QP too (2N + R variables: its setup was most of a
+        # slack tick; the paper form's infeasible runs were 46 % of a campaign's time)
+        if self.model_s is None:
+            model = self.daqp.Model()
+            flag, _ = model.setup(self.Hs, self.f_s, self.A_s, self.upper_s, self.lower_s, self.sense_s)
+            if flag < 0:
+                return QPResult(False, None, f"daqp setup exitflag {flag}", (time.perf_counter() - t0) * 1e3)
+            self.model_s = model
+        else:
+            self.model_s.update(f=self.f_s, A=self.A_s, bupper=self.upper_s, blower=self.lower_s)
+        x, _, flag, _ = self.model_s.solve()
         ms = (time.perf_counter() - t0) * 1e3
         if flag < 1:
+            self.model_s = None
             return QPResult(False, None, f"daqp exitflag {flag}", ms)
         x = np.asarray(x)
         return QPResult(True, x[: self.n], "optimal", ms, x[self.n:])
