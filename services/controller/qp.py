@@ -69,7 +69,7 @@ class CvxpyQP:
         # (turn-scale, tick 47). At 1e-12 the same states agree to <= 5e-9 on every tick of
         # six scenes, for one more Clarabel iteration a solve (mean 11.8 -> 12.8);
         # docs/reproduction.md "Backend agreement", python -m tools.backend_agreement.
-        self.opts = dict(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-10,
+        self.opts = dict(solver=cp.CLARABEL, warm_start=False, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-10,
                          tol_ktratio=1e-8, max_iter=200)
         # The relaxed problem's objective is dominated by w s^2: it needs tighter tolerances
         # for u to match the active-set solution (measured on 155 infeasible random states of
