@@ -225,12 +225,33 @@ class Bar:
             sys.stderr.write("\n")
 
 
-def run_sim_tasks(args, scenes, forms, results: Results) -> int:
+class Stop:
+    """Ctrl-C / SIGTERM as a flag the loops look at between results (a Dask client swallowed a
+    KeyboardInterrupt raised inside its wait: a campaign went on to the end). A second one
+    raises at once. A running `flexform up` child gets SIGINT (it halts and exits)."""
+
+    def __init__(self):
+        self.requested = False
+        self.child: subprocess.Popen | None = None
+
+    def __call__(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        if self.child is not None and self.child.poll() is None:
+            self.child.send_signal(signal.SIGINT)
+
+    def check(self) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+
+
+def run_sim_tasks(args, scenes, forms, results: Results, stop: Stop) -> int:
     """Every missing (scene, form) sim task on Dask; records appended as they finish."""
     todo = [(s, f) for s in scenes for f in forms if (s.index, f, "sim") not in results.done]
     if not todo:
         return 0
-    from distributed import as_completed
+    from distributed import wait
 
     client, cluster = open_client(args)
     bar = Bar(len(todo), len(forms), not args.quiet)
@@ -238,15 +259,24 @@ def run_sim_tasks(args, scenes, forms, results: Results) -> int:
     try:
         futures = [client.submit(run_task, scene_meta(s), s.text, f, args.backend, pure=False,
                                  key=f"flexform-{args.seed}-{s.index}-{f}-{time.time_ns()}") for s, f in todo]
-        for fut in as_completed(futures):
+        index = {fut.key: i for i, fut in enumerate(futures)}
+        pending = set(futures)
+        while pending:
+            stop.check()
             try:
-                rec = fut.result()
-            except Exception as e:  # a bug in a run: recorded, the campaign goes on
-                s, f = todo[futures.index(fut)]
-                rec = {**scene_meta(s), "form": f, "through": "sim", "class": "error", "success": False,
-                       "error": f"{type(e).__name__}: {e}"}
-            results.add(rec)
-            bar.update(rec)
+                done, pending = wait(pending, timeout=0.5, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                continue
+            for fut in sorted(done, key=lambda f: index[f.key]):
+                try:
+                    rec = fut.result()
+                except Exception as e:  # a bug in a run: recorded, the campaign goes on
+                    s, f = todo[index[fut.key]]
+                    rec = {**scene_meta(s), "form": f, "through": "sim", "class": "error", "success": False,
+                           "error": f"{type(e).__name__}: {e}"}
+                results.add(rec)
+                bar.update(rec)
+        stop.check()
     finally:
         bar.close()
         for fut in futures:
@@ -257,10 +287,11 @@ def run_sim_tasks(args, scenes, forms, results: Results) -> int:
     return len(todo)
 
 
-def run_stack_tasks(args, out: Path, scenes, forms, results: Results) -> None:
+def run_stack_tasks(args, out: Path, scenes, forms, results: Results, stop: Stop) -> None:
     """The sample through `flexform up` (lockstep), one at a time: every core is the stack's."""
     for s in scenes:
         for form in forms:
+            stop.check()
             if form == "none" or (s.index, form, "stack") in results.done:
                 continue
             path = out / scene_path(s.index)
@@ -277,12 +308,16 @@ def run_stack_tasks(args, out: Path, scenes, forms, results: Results) -> None:
             if not args.quiet:
                 sys.stderr.write(f"campaign: stack run {s.index} ({form}): {' '.join(cmd[2:])}\n")
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            stop.child = proc
             try:
                 _, err = proc.communicate(timeout=STACK_TIMEOUT_S)
             except BaseException:
                 proc.send_signal(signal.SIGINT)
                 proc.wait(30)
                 raise
+            finally:
+                stop.child = None
+            stop.check()  # an interrupted run is not a result
             summary = run_dir / "summary.json"
             if not summary.exists():
                 rec = {**scene_meta(s), "form": form, "through": "stack", "class": "error", "success": False,
@@ -304,13 +339,11 @@ def stack_sample(args, scenes) -> list:
     return [scenes[i] for i in sorted(pick.tolist())]
 
 
-def _terminate(signum, frame):  # SIGTERM ends a campaign as Ctrl-C does: a consistent file
-    raise KeyboardInterrupt
-
-
 def main(args: argparse.Namespace) -> int:
     forms = check_args(args)
-    signal.signal(signal.SIGTERM, _terminate)
+    stop = Stop()
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
     out = Path(args.out or f"runs/campaign-{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
     scenes = prepare(out, args, forms)
     results = Results(out / RESULTS)
@@ -319,10 +352,10 @@ def main(args: argparse.Namespace) -> int:
     try:
         if args.through == "stack":
             scenes = stack_sample(args, scenes)
-            run_sim_tasks(args, scenes, forms, results)
-            run_stack_tasks(args, out, scenes, forms, results)
+            run_sim_tasks(args, scenes, forms, results, stop)
+            run_stack_tasks(args, out, scenes, forms, results, stop)
         else:
-            run_sim_tasks(args, scenes, forms, results)
+            run_sim_tasks(args, scenes, forms, results, stop)
     except KeyboardInterrupt:
         results.close()
         sys.stderr.write(f"flexform campaign: interrupted; {len(results.records)} records in {out / RESULTS} "
