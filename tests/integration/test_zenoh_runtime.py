@@ -14,12 +14,32 @@ from .stack_util import ROOT
 pytestmark = [pytest.mark.timeout(60),
               pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="thread names from /proc")]
 
+# Zenoh names its threads once they start, a moment after the session opens (a one-shot
+# snapshot taken at once saw only ['app-', 'python'] on a busy machine): wait for the first
+# runtime thread, then take the union of the names over the next 0.5 s.
 CHILD = """
-import os, sys
+import os, sys, time
 from common.bus import Bus
+
+def names():
+    out = set()
+    for t in os.listdir("/proc/self/task"):
+        try:
+            out.add(open(f"/proc/self/task/{t}/comm").read().strip().rstrip("0123456789"))
+        except OSError:  # a thread that ended meanwhile
+            pass
+    return out
+
 with Bus("probe", sys.argv[1], listen=["tcp/127.0.0.1:0"], connect=[]) as bus:
-    names = {open(f"/proc/self/task/{t}/comm").read().strip().rstrip("0123456789") for t in os.listdir("/proc/self/task")}
-    print(os.environ["ZENOH_RUNTIME"], sorted(names))
+    seen, deadline = names(), time.monotonic() + 20
+    while not seen & {"rx-", "acc-", "net-"} and time.monotonic() < deadline:
+        time.sleep(0.02)
+        seen |= names()
+    end = time.monotonic() + 0.5
+    while time.monotonic() < end:
+        time.sleep(0.02)
+        seen |= names()
+    print(os.environ["ZENOH_RUNTIME"], sorted(seen))
 """
 
 
