@@ -118,20 +118,27 @@ def test_overstretch_under_rotation_paper_breaks():
     assert d01(paper).max() > 5.0 + 0.1  # measured: 5.87 m
 
 
-def _inside_stop_set(ctrl, rng, n):
+def _inside_stop_set(ctrl, rng, base):
     """Random P, Pdot inside the sound form's safe set: every pair within [D_min + 0.1,
     D_max - margin] and at rest after the common stop within D_max - margin, every robot
-    under the speed cap, every collision barrier positive."""
-    cbf, I, J = ctrl.cbf, *np.triu_indices(n, 1)
+    under the speed cap, every collision barrier positive. P: the polygon `base` shaken;
+    Pdot: random under the cap, shrunk until the state is inside."""
+    cbf = ctrl.cbf
+    n = base.shape[1]
+    I, J = np.triu_indices(n, 1)
     cap = cbf.brake_fraction * 5.0 * cbf.stop_time
     while True:
-        P, V = rng.uniform(-2.5, 2.5, (2, n)), rng.uniform(-cap, cap, (2, n))
-        X, Xd = P[:, I] - P[:, J], V[:, I] - V[:, J]
-        d, E = np.hypot(*X), np.hypot(*(X + Xd * cbf.stop_time / 2))
-        _, _, h, _, _ = ctrl.rows.build(P, V, Obstacles.empty())
-        if (max(d.max(), E.max()) < cbf.d_max - cbf.margin and d.min() > cbf.d_min_agent + 0.1
-                and (h[ctrl.rows.slices["agent_agent"]] > 0).all()):
-            return P, V
+        P = base + rng.normal(0, 0.4, base.shape)
+        d = np.hypot(*(P[:, I] - P[:, J]))
+        if d.max() >= cbf.d_max - cbf.margin or d.min() <= cbf.d_min_agent + 0.1:
+            continue
+        V = rng.uniform(-cap, cap, (2, n))
+        for _ in range(12):
+            E = np.hypot(*((P[:, I] - P[:, J]) + (V[:, I] - V[:, J]) * cbf.stop_time / 2))
+            _, _, h, _, _ = ctrl.rows.build(P, V, Obstacles.empty())
+            if E.max() < cbf.d_max - cbf.margin and (h[ctrl.rows.slices["agent_agent"]] > 0).all():
+                return P, V
+            V = V * 0.75
 
 
 @pytest.mark.parametrize("n", [3, 4, 5, 6])
@@ -148,7 +155,7 @@ def test_sound_pairs_stay_in_bounds_from_any_safe_state_whatever_the_push(n):
     I, J = np.triu_indices(n, 1)
     for _ in range(30):
         ctrl = Controller(sc, backend="daqp", form="sound")
-        P, V = _inside_stop_set(ctrl, rng, n)
+        P, V = _inside_stop_set(ctrl, rng, sc.start)
         U_f = rng.uniform(-8, 8, (2, n))
         Ps, diags = run(ctrl, P, V, lambda *_, U_f=U_f: U_f, T=3.0)
         d = np.hypot(*(Ps[:, :, I] - Ps[:, :, J]).transpose(1, 0, 2))
