@@ -127,26 +127,23 @@ def _check_faults_file(path: Path) -> None:
     load_faults(path)
 
 
-def load_limit(text: str) -> float:
-    """--wait-idle's LOAD: a finite load average >= 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a load average (a finite number >= 0)")
-    return value
+def nonnegative(what: str):
+    """An argparse type: a finite number >= 0, or an error that says it should be `what`."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and value >= 0):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what} (a finite number >= 0)")
+        return value
+
+    return parse
 
 
-def hold_seconds(text: str) -> float:
-    """--hold's S: a finite number of seconds >= 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a hold time (a finite number of seconds >= 0)")
-    return value
+load_limit = nonnegative("a load average")  # --wait-idle's LOAD
+hold_seconds = nonnegative("a hold time in seconds")  # sim --hold's S
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
