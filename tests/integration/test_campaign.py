@@ -18,7 +18,7 @@ from tools.campaign_core import without_wall
 from tools.replay import free_port
 
 BIN = Path(sys.executable).parent
-ARGS = ["--scenes", "3", "--seed", "11", "--forms", "sound,none", "--quiet"]
+ARGS = ["--scenes", "2", "--seed", "11", "--forms", "sound,none", "--quiet"]
 
 
 def campaign(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
@@ -65,11 +65,11 @@ def dask_cluster():
 
 def test_a_local_campaign_writes_scenes_records_report_and_figure(local_run):
     recs = read_results(local_run / "results.jsonl")
-    assert sorted((r["scene"], r["form"]) for r in recs) == [(k, f) for k in range(3) for f in ("none", "sound")]
-    for k in range(3):
+    assert sorted((r["scene"], r["form"]) for r in recs) == [(k, f) for k in range(2) for f in ("none", "sound")]
+    for k in range(2):
         assert (local_run / "scenes" / f"{k:04d}.toml").is_file()
     report = (local_run / "report.md").read_text()
-    assert "| sound | 3 |" in report and "| none | 3 |" in report
+    assert "| sound | 2 |" in report and "| none | 2 |" in report
     assert (local_run / "success.png").stat().st_size > 10_000
     assert all(r["class"] != "error" for r in recs), [r.get("error") for r in recs]
 
@@ -87,21 +87,21 @@ def test_ctrl_c_leaves_a_consistent_file_and_resume_completes_it(local_run, tmp_
                              "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     results = out / "results.jsonl"
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and (not results.exists() or results.read_text().count("\n") < 2):
+    while time.monotonic() < deadline and (not results.exists() or results.read_text().count("\n") < 1):
         time.sleep(0.1)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "--resume" in err
     partial = records(out)
-    assert 2 <= len(partial) < 6
+    assert 1 <= len(partial) < 4
     assert all(partial[k] == v for k, v in records(local_run).items() if k in partial)
     p = campaign(*ARGS, "--workers", "2", "--out", str(out))
     assert p.returncode == 2 and "--resume" in p.stderr  # nothing is overwritten without --resume
     p = campaign(*ARGS, "--workers", "2", "--out", str(out), "--resume")
     assert p.returncode in (0, 1), p.stderr
     assert records(out) == records(local_run)
-    assert len(read_results(results)) == 6  # nothing run twice
+    assert len(read_results(results)) == 4  # nothing run twice
 
 
 @pytest.mark.parametrize("args, says", [

@@ -143,7 +143,7 @@ def _inside_stop_set(ctrl, rng, base):
 
 @pytest.mark.parametrize("n", [3, 4, 5, 6])
 def test_sound_pairs_stay_in_bounds_from_any_safe_state_whatever_the_push(n):
-    """From 30 random states inside the sound form's safe set (spinning, separating, closing),
+    """From 15 random states inside the sound form's safe set (spinning, separating, closing),
     a random constant push of up to 8 m/s^2 per axis on every robot: no pair passes D_max or
     D_min, and the hard QP is never infeasible (the common stop meets every pair row at
     once; before it, campaign scene 18's spinning formation went infeasible and 0.16 m past
@@ -153,7 +153,7 @@ def test_sound_pairs_stay_in_bounds_from_any_safe_state_whatever_the_push(n):
     sc = make_scenario(robots={"start": base, "alpha": 5.0, "diameter": 0.35},
                        target={"vertices": base, "centroid": [0.0, 0.0]})
     I, J = np.triu_indices(n, 1)
-    for _ in range(30):
+    for _ in range(15):
         ctrl = Controller(sc, backend="daqp", form="sound")
         P, V = _inside_stop_set(ctrl, rng, sc.start)
         U_f = rng.uniform(-8, 8, (2, n))

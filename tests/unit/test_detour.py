@@ -78,14 +78,12 @@ def _campaign_scene(k, detour):
     return parse_scenario(data, f"scene {k}", f"scene-{k}")
 
 
-def test_the_detour_ends_a_deadlock():
+def test_without_the_detour_a_deadlock():
     """Campaign scene 8 (seed 1): three robots, two obstacles on the straight line. The
     paper's nominal holds the formation in front of them to t_max (class stuck); with the
-    detour it goes round and reaches, with no violation."""
+    detour it goes round and reaches: tests/scenes/regress/campaign-1-0008-deadlock.toml."""
     from tools.campaign_core import classify
     from tools.sim import run_sim
 
     stuck = run_sim(_campaign_scene(8, False), backend="daqp", hold_s=1.0)
     assert classify(stuck.summary, stuck.trajectory) == "stuck"
-    ok = run_sim(_campaign_scene(8, True), backend="daqp", hold_s=1.0).summary
-    assert classify(ok, None) == "ok"

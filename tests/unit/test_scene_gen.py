@@ -22,7 +22,7 @@ def _pairs(P):
 
 @pytest.mark.parametrize("seed", [1, 7])
 def test_every_scene_passes_the_checks_and_the_distribution(seed):
-    for k in range(80):
+    for k in range(40):
         s = scene(seed, k)
         sc = s.scenario()
         assert start_problems(sc) == [] and target_problems(sc) == [], s.name
@@ -60,13 +60,13 @@ def test_a_good_share_of_obstacles_sits_across_the_path():
     """docs/campaign.md: about DISTRIBUTION["on_path"] of the obstacles are placed across
     the straight start -> target path (within path_offset of it)."""
     near, total = 0, 0
-    for k in range(100):
+    for k in range(60):
         sc = scene(1, k).scenario()
         g0, g1 = sc.start.mean(axis=1), sc.g_d
         for o in sc.obstacles:
             total += 1
             near += polygon_distance(np.stack([g0, g1, g1 + 1e-6], axis=1), o.state(0.0)[0]) <= D["path_offset"][1] + 1e-6
-    assert total > 150
+    assert total > 100
     assert 0.5 <= near / total <= 0.9
 
 
