@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[2]
 @pytest.mark.timeout(400)
 def test_chaos_quick_runs_the_stack_and_writes_the_table(tmp_path):
     out, js, md = tmp_path / "runs", tmp_path / "chaos.json", tmp_path / "chaos.md"
-    proc = subprocess.run([sys.executable, "-m", "tools.chaos", "--quick", "--out", str(out), "--json", str(js),
+    proc = subprocess.run([sys.executable, "-m", "tools.chaos", "--quick", "--jobs", "2", "--out", str(out), "--json", str(js),
                            "--md", str(md)], cwd=REPO, capture_output=True, text=True, timeout=380)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     records = json.loads(js.read_text())
