@@ -33,10 +33,11 @@ def test_the_way_misses_every_disc_and_is_not_much_longer_than_needed(seed):
     rng = np.random.default_rng(seed)
     g, goal = np.zeros(2), np.array([20.0, 0.0])
     m = int(rng.integers(1, 7))
-    centres = np.vstack((rng.uniform(4, 16, m), rng.uniform(-3, 3, m)))
-    radii = rng.uniform(1.0, 3.0, m)
-    if np.any(np.hypot(*(centres - g[:, None])) < radii) or np.any(np.hypot(*(centres - goal[:, None])) < radii):
-        pytest.skip("a disc holds an end")
+    while True:  # discs that leave both ends out (the detour shrinks any that does not)
+        centres = np.vstack((rng.uniform(4, 16, m), rng.uniform(-3, 3, m)))
+        radii = rng.uniform(1.0, 3.0, m)
+        if np.all(np.hypot(*(centres - g[:, None])) >= radii) and np.all(np.hypot(*(centres - goal[:, None])) >= radii):
+            break
     way = shortest_way(g, goal, centres, radii)
     assert np.array_equal(way[-1], goal)
     pts = np.array([g, *way]).T
