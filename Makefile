@@ -5,6 +5,9 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 PYTEST_ARGS ?=
+# Two pytest workers: the stack tests (tests/integration, one xdist group: never two stacks at
+# once, tests/conftest.py) on one, the unit tests spread over both.
+PYTEST_JOBS ?= -n 2 --dist loadgroup
 
 .PHONY: run test bench lint clean-runs
 
@@ -20,7 +23,7 @@ run: $(STAMP)
 	@$(BIN)/flexform $(RUN_CMD)
 
 test: $(STAMP)
-	@$(BIN)/python -m pytest $(PYTEST_ARGS)
+	@$(BIN)/python -m pytest $(PYTEST_JOBS) $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	@$(BIN)/flexform bench controller --wait-idle 1 --json docs/bench-controller.json

@@ -1,15 +1,15 @@
 """The supervisor behind `flexform up`: start, watch, restart and stop the stack.
 
 It opens the rendezvous Zenoh session (listening on a free loopback port that
-every child connects to), starts the stack's processes in order, each in its own
-session so a terminal Ctrl-C reaches only the supervisor, waits for each one's
+every child connects to), starts the stack's processes at once in stack order, each in
+its own session so a terminal Ctrl-C reaches only the supervisor, waits for each one's
 liveliness token, and writes each one's log to <run>/logs/<service>.log. While
 the run goes it shows a status line, restarts failed services per their policy,
 and keeps the run's books from the world's ground truth and the controller's
 status. The run ends when the target is reached and held (sim time), at t_max,
 on Ctrl-C, or when a service fails past its restart budget; then everything is
-stopped in reverse order (SIGINT, SIGTERM after 5 s, SIGKILL after 5 more) and
-summary.json is written.
+stopped: every one but the first together, then the first (SIGINT, SIGTERM after
+5 s, SIGKILL after 5 more) and summary.json is written.
 """
 
 from __future__ import annotations
@@ -221,10 +221,17 @@ class Supervisor:
             book.end_at_last_truth("the world did not end the run")
 
     def _start_all(self, alive) -> bool:
+        """Spawn every child at once, in stack order, then wait until each is alive.
+
+        Not one after another: the nodes' imports overlap on the cores (8 processes of the
+        default stack: 4.0 s -> 1.9 s from the first spawn to the last ready, measured). Order
+        still holds where it matters: the world waits for every participant's token before
+        tick 0, and the recorder's subscriptions are declared before its token."""
+        deadline = time.monotonic() + self.stack.readiness_timeout
         for c in self.children:
             sched = c.start(self.env)
             self.say(f"event=spawn service={c.name} pid={c.proc.pid} sched={sched!r}")
-            deadline = time.monotonic() + self.stack.readiness_timeout
+        for c in self.children:
             while c.name not in alive.alive:
                 if self.interrupted or not c.running or time.monotonic() > deadline:
                     why = "interrupted" if self.interrupted else (
@@ -315,24 +322,38 @@ class Supervisor:
                     pass
 
     def stop_all(self) -> None:
-        """Reverse order: SIGINT, then SIGTERM after 5 s, then SIGKILL after 5 more. Each signal
-        is followed by SIGCONT (as systemd does), so a stopped process handles it at once."""
-        for c in reversed(self.children):
+        """Every child but the stack's first together (signalled in reverse order), then the first
+        (the recorder of the default stack: it stops once everything it records has). For each:
+        SIGINT, SIGTERM after STOP_GRACE_S, SIGKILL after 5 s more; each signal followed by SIGCONT
+        (as systemd does), so a stopped process handles it at once. Together, not one by one: a
+        node's close takes ~0.3 s (8 processes: 2.1 -> 0.6 s, measured)."""
+        for c in self.children:
             c.next_start = 0.0
-            if not c.running:
-                continue
-            for sig, wait in ((signal.SIGINT, STOP_GRACE_S), (signal.SIGTERM, STOP_GRACE_S), (signal.SIGKILL, 5.0)):
+        rest = list(reversed(self.children[1:]))
+        for wave in (rest, self.children[:1]):
+            self._stop_wave([c for c in wave if c.running])
+
+    def _stop_wave(self, wave: list[Child]) -> None:
+        steps = ((signal.SIGINT, STOP_GRACE_S), (signal.SIGTERM, STOP_GRACE_S), (signal.SIGKILL, 5.0))
+        pending = list(wave)
+        for sig, wait in steps:
+            for c in pending:
                 try:
                     c.proc.send_signal(sig)
                     if sig != signal.SIGKILL:
                         c.proc.send_signal(signal.SIGCONT)
                 except ProcessLookupError:
-                    break
-                try:
-                    c.proc.wait(timeout=wait)
-                    break
-                except subprocess.TimeoutExpired:
+                    pass
+            deadline = time.monotonic() + wait
+            while pending and time.monotonic() < deadline:
+                for c in [c for c in pending if c.proc.poll() is not None]:
+                    pending.remove(c)
+                    self.say(f"event=stopped service={c.name} pid={c.proc.pid} code={c.proc.poll()}")
+                time.sleep(0.01)
+            for c in pending:
+                if sig != signal.SIGKILL:
                     self.say(f"event=stop_escalate service={c.name} pid={c.proc.pid} signal={sig.name}")
+        for c in pending:  # SIGKILL did not end it within 5 s (uninterruptible sleep)
             self.say(f"event=stopped service={c.name} pid={c.proc.pid} code={c.proc.poll()}")
 
     # ------------------------------------------------------------------ summary

@@ -90,9 +90,11 @@ def test_realtime_keeps_wall_clock_pace(tmp_path):
 def test_kill_9_mid_run(tmp_path, victim):
     """kill -9 at about t = 5 s: no contact, every robot left without fresh commands brakes to
     rest within its braking distance, the supervisor restarts the process, the target is reached
-    (the tracker's run stops at 12 s: its kill leaves no robot without commands)."""
-    scene = "paper-s1" if victim != "tracker" else str(scenario_variant(tmp_path, "paper-s1", t_max=12.0))
-    up = Up(scene, out=tmp_path / "run", ns=f"t-kill-{victim}")
+    (the tracker's run stops at 12 s: its kill leaves no robot without commands). paper-s1 at
+    dt = 0.03 s: the same path in a third of the ticks (the kill is the point, not the period)."""
+    top = {"dt": 0.03} if victim != "tracker" else {"dt": 0.03, "t_max": 12.0}
+    scene = scenario_variant(tmp_path, "paper-s1", **top)
+    up = Up(str(scene), out=tmp_path / "run", ns=f"t-kill-{victim}")
     obs = None
     try:
         obs = Observer(up, n=4)
@@ -118,7 +120,7 @@ def test_kill_9_mid_run(tmp_path, victim):
     assert not any(s["contacts"].values()) and (s["reached"] or victim == "tracker"), s
     if victim == "tracker":
         assert s["t_end"] == pytest.approx(12.0) and not any(s["violations"].values()), s
-    sc = load_scenario("paper-s1")
+    sc = load_scenario(str(scene))
     last = min(max(obs.P) - 1, round(s["t_end"] / sc.dt))  # then the stack stops, controller first
     first = dict.fromkeys(range(4), k_kill)
     if victim == "driver-2":
@@ -166,7 +168,7 @@ def test_ctrl_c_stops_every_child(tmp_path):
 
 
 def test_live_target_change(tmp_path):
-    sc = scenario_variant(tmp_path, "paper-s1", t_max=45.0)
+    sc = scenario_variant(tmp_path, "paper-s1", dt=0.03)
     up = Up(str(sc), out=tmp_path / "run", ns="t-target")
     new_P_d = np.array([[-6.0, -3.0, -3.0, -6.0], [4.0, 4.0, 6.0, 6.0]])  # 3 x 2 at (-4.5, 5), clear of obstacles
     try:
