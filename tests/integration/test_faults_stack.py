@@ -84,9 +84,13 @@ def test_same_faulty_run_twice_same_seed_identical_summaries(tmp_path):
 
 
 def test_command_outage_brakes_the_robots_then_the_run_recovers(tmp_path):
-    faults = tmp_path / "outage.toml"  # t = 1 s .. 2 s: the robots are near top speed (~2.5 m/s)
-    faults.write_text('[[fault]]\nkey = "robot/*/cmd"\ndrop = 1.0\nfrom_tick = 100\nto_tick = 200\n')
-    up = Up("paper-s1", "--faults", str(faults), out=tmp_path / "run", ns="t-outage")
+    """paper-s1 at dt = 0.03 s (the same path in a third of the ticks): every command of ticks
+    33..66 (t = 1 s .. 2 s, the robots near top speed, ~2.5 m/s) dropped."""
+    sc = scenario_variant(tmp_path, "paper-s1", dt=0.03)
+    dt, a, b, end = 0.03, 33, 67, 100  # the outage is ticks [a, b); the observer keeps ticks .. end
+    faults = tmp_path / "outage.toml"
+    faults.write_text(f'[[fault]]\nkey = "robot/*/cmd"\ndrop = 1.0\nfrom_tick = {a}\nto_tick = {b}\n')
+    up = Up(str(sc), "--faults", str(faults), out=tmp_path / "run", ns="t-outage")
     P: dict[int, np.ndarray] = {}
     try:
         port = up.port()
@@ -94,24 +98,24 @@ def test_command_outage_brakes_the_robots_then_the_run_recovers(tmp_path):
             truth = bus.subscribe(bus.topics.truth(), Truth, n_robots=4)
             bus.announce()
             deadline = time.monotonic() + 240
-            while max(P, default=-1) < 300 and time.monotonic() < deadline:
+            while max(P, default=-1) < end and time.monotonic() < deadline:
                 for d in truth.recv(timeout=0.5):
                     P[d.msg.tick] = np.array(d.msg.robots)
         rc, s = up.wait(300)
     finally:
         up.close()
-    assert all(k in P for k in range(90, 300)), f"observer missed ticks (got {min(P, default=None)}..)"
-    dt = 0.01
-    speed = {k: np.hypot(*(P[k + 1] - P[k]).T).max() / dt for k in range(90, 299)}
-    assert min(speed[k] for k in range(90, 100)) > 1.0  # moving at speed when the outage starts
-    assert max(speed[k] for k in range(170, 200)) < 0.02  # braked to rest without any command
-    assert max(speed[k] for k in range(230, 299)) > 0.2  # commands back: moving again
+    assert all(k in P for k in range(a - 3, end)), f"observer missed ticks (got {min(P, default=None)}..)"
+    speed = {k: np.hypot(*(P[k + 1] - P[k]).T).max() / dt for k in range(a - 3, end - 1)}
+    assert min(speed[k] for k in range(a - 3, a)) > 1.0  # moving at speed when the outage starts
+    # the watchdog brakes after 6 periods without a command; from 2.5 m/s at 5 m/s^2: 17 more
+    assert max(speed[k] for k in range(a + 6 + 18, b)) < 0.02  # braked to rest without any command
+    assert max(speed[k] for k in range(b + 10, end - 1)) > 0.2  # commands back: moving again
     assert not any(s["contacts"].values()), s["contacts"]
     assert s["reached"], s
-    assert s["faults"]["dropped"] == 4 * 100 and s["faults"]["delayed"] == 0
+    assert s["faults"]["dropped"] == 4 * (b - a) and s["faults"]["delayed"] == 0
     for i in range(4):
         st = json.loads((tmp_path / "run" / "stats" / f"driver-{i}.json").read_text())
-        assert st["braking_ticks"] >= 90, st  # the watchdog, not the controller, stopped it
+        assert st["braking_ticks"] >= b - a - 7, st  # the watchdog, not the controller, stopped it
 
 
 def test_realtime_jitter_and_drop_then_a_live_policy_change(tmp_path):

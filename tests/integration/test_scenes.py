@@ -12,7 +12,7 @@ import pytest
 
 from tools.cli import main
 
-from .stack_util import run_up
+from .stack_util import run_up, scenario_variant
 
 REACHABLE = {"hexagon-gap": True, "octagon-4": True, "turn-scale": True, "held-rectangle": True,
              "unreachable": False}
@@ -49,12 +49,15 @@ def test_scene_through_sim(tmp_path, capsys, scene, backend):
 
 # Through the stack: the meshed polygon (hexagon-gap), the outline (held-rectangle) and the
 # stop short (unreachable); octagon-4 and turn-scale pass the stack too (docs/reproduction.md)
-# but cost ~45 s more of make test for what the sim tests already check.
-STACK_RUNS = ["hexagon-gap", "held-rectangle", "unreachable"]
+# but cost ~45 s more of make test for what the sim tests already check. The two at dt = 0.01
+# run at 0.03 here: the same scene in a third of the ticks (the sim tests run them as they are).
+STACK_RUNS = {"hexagon-gap": 0.03, "held-rectangle": 0.03, "unreachable": None}
 
 
 @pytest.mark.parametrize("scene", STACK_RUNS)
 def test_scene_through_the_stack(tmp_path, scene):
-    rc, s, _ = run_up(scene, "--no-record", out=tmp_path / "run", ns=f"t-scene-{scene}", timeout=300)
+    dt = STACK_RUNS[scene]
+    path = scene if dt is None else str(scenario_variant(tmp_path, scene, dt=dt))
+    rc, s, _ = run_up(path, "--no-record", out=tmp_path / "run", ns=f"t-scene-{scene}", timeout=300)
     assert s["mode"] == "lockstep" and s["failed_service"] is None
     check(s, scene, rc)
