@@ -71,13 +71,12 @@ import msgspec
 import zenoh
 
 from common.config import ConfigError
+from common.env import ENV_CONNECT, ENV_FAULTS, ENV_LISTEN, ENV_MODE, ENV_RUN_DIR, ENV_SEED
 from common.messages import FaultPolicyMsg, Message, MessageError, decode, encode, type_for_key
 from common.presence import AliveWatch
-from common.receive import ENV_FAULTS, ENV_RUN_DIR, ENV_SEED, MAX_TICKS_AHEAD, NodeFaults, TickGuard
+from common.receive import MAX_TICKS_AHEAD, NodeFaults, TickGuard
 from common.topics import Kind, Topics, parse_key, validate_service
 from common.zenoh_conf import (
-    ENV_CONNECT,
-    ENV_LISTEN,
     close_at_exit,
     endpoints,
     profile_path,
@@ -86,7 +85,6 @@ from common.zenoh_conf import (
 
 log = logging.getLogger("flexform.bus")
 
-ENV_MODE = "FLEXFORM_MODE"  # lockstep | realtime
 MODES = ("lockstep", "realtime")
 REJECT_LOG_PERIOD = 1.0  # s between "rejected" log lines per key (the counter is exact)
 __all__ = ["Bus", "Delivery", "Publisher", "Subscription", "AliveWatch", "deliver_now", "MAX_TICKS_AHEAD",

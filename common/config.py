@@ -551,7 +551,7 @@ class Stack:
     readiness_timeout: float = 60.0
     hold_reached_s: float = 1.0  # a run ends once the target is reached and held this long (sim time)
     stall_timeout_s: float = 60.0  # wall s without a new tick before a started run counts as failed
-    cpu_latency_us: int | None = None  # a PM QoS request held during the run (common.node.CpuLatency)
+    cpu_latency_us: int | None = None  # a PM QoS request held during the run (common.sched.CpuLatency)
 
 
 def resolve_stack_path(name_or_path: str | Path) -> Path | None:

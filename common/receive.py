@@ -22,14 +22,12 @@ from pathlib import Path
 import msgspec
 
 from common.config import ConfigError
+from common.env import ENV_FAULTS, ENV_RUN_DIR, ENV_SEED
 from common.faults import FaultLayer, check_key, load_faults, make_policy
 from common.messages import FaultPolicyMsg, MessageError
 
 log = logging.getLogger("flexform.bus")
 
-ENV_FAULTS = "FLEXFORM_FAULTS"
-ENV_SEED = "FLEXFORM_SEED"
-ENV_RUN_DIR = "FLEXFORM_RUN_DIR"
 MAX_TICKS_AHEAD = 1000
 REANCHOR_S = 2.0
 

@@ -59,6 +59,25 @@ _ROBOT = {
     ("robot", "cmd"): Kind.CMD,
 }
 ROBOT_KINDS = frozenset(_ROBOT.values())
+ROBOT_TOPICS = frozenset({"odom", "actuation", "state", "cmd"})  # Topics methods taking a robot index
+
+# The liveliness names (alive/<name>) of a stack's services; a per-robot process is <name>-<i>.
+WORLD = "world"
+DRIVER = "driver"
+TRACKER = "tracker"
+CONTROLLER = "controller"
+RECORDER = "recorder"
+SUPERVISOR = "supervisor"
+
+
+def robot_service(name: str, i: int | None) -> str:
+    """<name>-<i>: the process of robot i (None: the pattern <name>-* of all of them)."""
+    return f"{name}-{'*' if i is None else i}"
+
+
+def driver(i: int | None = None) -> str:
+    """driver-<i>, or the pattern driver-* for None."""
+    return robot_service(DRIVER, i)
 
 
 class ParsedKey(NamedTuple):

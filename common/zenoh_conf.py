@@ -15,10 +15,9 @@ import weakref
 from collections.abc import Iterable
 from pathlib import Path
 
+from common.env import ENV_ZENOH_PROFILE
+
 PROFILE_DIR = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
-ENV_CONNECT = "FLEXFORM_ZENOH_CONNECT"
-ENV_LISTEN = "FLEXFORM_ZENOH_LISTEN"
-ENV_PROFILE = "FLEXFORM_ZENOH_PROFILE"
 
 # Zenoh's thread pools (its ZRuntime, read once per process from this variable, RON syntax).
 # Its acceptor and network runtimes each keep a thread that woke once per control tick in
@@ -51,7 +50,7 @@ def endpoints(arg: Iterable[str] | None, env: str) -> list[str] | None:
 
 
 def profile_path(profile: str | os.PathLike | None) -> Path:
-    profile = profile or os.environ.get(ENV_PROFILE) or "local"
+    profile = profile or os.environ.get(ENV_ZENOH_PROFILE) or "local"
     path = Path(profile)
     if path.suffix != ".json5":
         path = PROFILE_DIR / f"{profile}.json5"

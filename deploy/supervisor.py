@@ -27,10 +27,21 @@ from pathlib import Path
 import numpy as np
 
 from common.config import ProcessSpec, Scenario, Stack
+from common.env import (
+    ENV_CONNECT,
+    ENV_FAULTS,
+    ENV_MODE,
+    ENV_RT_PRIORITY,
+    ENV_RUN_DIR,
+    ENV_SEED,
+    ENV_STACK_FILE,
+    ENV_ZENOH_PROFILE,
+)
 from common.messages import Event
 from common.metrics import RunMetrics, tick_stats
-from common.node import ENV_RT_PRIORITY, CpuLatency, set_rt_priority
 from common.scene_check import target_problems
+from common.sched import CpuLatency, set_rt_priority
+from deploy.graph import check_stack
 from common.verdict import held, run_exit_code
 from tools.sim import SCHEMA_VERSION
 
@@ -89,6 +100,7 @@ class Supervisor:
                  ns: str, realtime: bool = False, seed: int | None = None, quiet: bool = False,
                  extra_args: dict[str, list[str]] | None = None, faults: Path | None = None,
                  only: set[str] | None = None, port: int | None = None, host: str = "127.0.0.1"):
+        check_stack(stack)  # before anything starts: every required input has a publisher
         self.stack, self.sc, self.run_dir = stack, scenario, run_dir
         self.ns, self.realtime, self.quiet = ns, realtime, quiet
         self.seed = scenario.seed if seed is None else seed
@@ -118,16 +130,16 @@ class Supervisor:
                     argv += ["--wait-for", ",".join(participants), "--ready-timeout", str(stack.readiness_timeout),
                              "--hold", repr(stack.hold_reached_s)]
                 self.children.append(Child(spec, name, argv, run_dir / "logs" / f"{name}.log"))
-        self.env = {**os.environ, "FLEXFORM_ZENOH_CONNECT": f"tcp/{host}:{self.port}",
-                    "FLEXFORM_ZENOH_PROFILE": stack.zenoh_profile, "FLEXFORM_RUN_DIR": str(run_dir),
-                    "FLEXFORM_SEED": str(self.seed), "FLEXFORM_MODE": "realtime" if realtime else "lockstep",
-                    "FLEXFORM_STACK_FILE": str(Path(stack.source).resolve()), "PYTHONUNBUFFERED": "1"}
+        self.env = {**os.environ, ENV_CONNECT: f"tcp/{host}:{self.port}",
+                    ENV_ZENOH_PROFILE: stack.zenoh_profile, ENV_RUN_DIR: str(run_dir),
+                    ENV_SEED: str(self.seed), ENV_MODE: "realtime" if realtime else "lockstep",
+                    ENV_STACK_FILE: str(Path(stack.source).resolve()), "PYTHONUNBUFFERED": "1"}
         for var in BLAS_THREAD_VARS:  # each node does small linear algebra on 2 cores: BLAS worker
             self.env.setdefault(var, "1")  # threads only spin and steal CPU from the other nodes
-        self.env.pop("FLEXFORM_FAULTS", None)  # only --faults decides, never a stray environment
+        self.env.pop(ENV_FAULTS, None)  # only --faults decides, never a stray environment
         self.env.pop(ENV_RT_PRIORITY, None)  # only the stack file's rt_priority decides
         if faults is not None:
-            self.env["FLEXFORM_FAULTS"] = str(Path(faults).resolve())
+            self.env[ENV_FAULTS] = str(Path(faults).resolve())
         self.interrupted = False
         self.failed: str | None = None
         self.events = None  # the supervisor/events publisher while the bus is open

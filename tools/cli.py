@@ -118,6 +118,20 @@ def cmd_up(args: argparse.Namespace) -> int:
     return run_exit_code(s)  # the same rule as `flexform sim`, from what summary.json says
 
 
+def cmd_graph(args: argparse.Namespace) -> int:
+    from common.config import STACK_DIR, load_stack, resolve_stack_path
+    from deploy.graph import check_stack, stack_graph
+
+    path = resolve_stack_path(args.stack)
+    if path is None:
+        raise ConfigError(str(STACK_DIR / f"{args.stack}.toml"), "stack", "no such stack file")
+    stack = load_stack(path)
+    graph = stack_graph(stack)
+    print(graph.mermaid() if args.mermaid else graph.text())
+    check_stack(stack)  # a broken stack: the first problem on stderr, exit 2
+    return 0
+
+
 def _check_faults_file(path: Path) -> None:
     """Validate a faults file before any process starts (ConfigError names file and field)."""
     try:
@@ -202,6 +216,14 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--quiet", action="store_true", help="no live status line")
     u.add_argument("--allow-unsafe-start", action="store_true", help=UNSAFE_START_HELP)
     u.set_defaults(func=cmd_up)
+
+    g = sub.add_parser("graph", help="the stack's dataflow: processes, keys, who needs what every tick",
+                       description="Print the dataflow of a stack from its services' declared ports "
+                                   "(common.dataflow): text, or Mermaid with --mermaid. Exit 2 if a "
+                                   "process needs an input every tick that no process publishes.")
+    g.add_argument("stack", nargs="?", default="default", help="a stack in deploy/stacks or a .toml path")
+    g.add_argument("--mermaid", action="store_true", help="a Mermaid flowchart instead of text")
+    g.set_defaults(func=cmd_graph)
 
     b = sub.add_parser("bench", help="benchmarks, printed and written as JSON")
     b.add_argument("what", choices=("controller", "stack"), help="which benchmark")

@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 from common.config import ConfigError
+from common.env import ENV_CONNECT
 from common.faults import FaultPolicy, check_key, make_policy, parse_assignments
 
 EXIT_OK, EXIT_NOT_APPLIED, EXIT_BAD_INPUT = 0, 1, 2
@@ -76,7 +77,7 @@ def send(args: argparse.Namespace) -> int:
         msg = FaultPolicyMsg(tick=0, t=0.0, op="set", key_expr=pol.key, params=pol.params())
     else:
         msg = FaultPolicyMsg(tick=0, t=0.0, op="clear", key_expr=check_key(args.key_expr, "flexform faults clear"))
-    run = _run_dir(args.run, required=not (args.ns and (args.connect or os.environ.get("FLEXFORM_ZENOH_CONNECT"))))
+    run = _run_dir(args.run, required=not (args.ns and (args.connect or os.environ.get(ENV_CONNECT))))
     ns, connect = args.ns, [args.connect] if args.connect else None
     if run is not None:
         port, run_ns = _supervisor_endpoint(run)

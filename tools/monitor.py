@@ -36,6 +36,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from common.config import ConfigError, load_scenario, parse_scenario
+from common.dataflow import In, Ports
 from common.messages import (
     MESSAGE_TYPES,
     ControllerStatus,
@@ -50,6 +51,9 @@ from common.messages import (
     decode,
     type_for_key,
 )
+
+# As a stack service: an observer of the whole namespace, needed by nobody (deploy.graph).
+PORTS = Ports("monitor", inputs={"all": In("all", None)})
 
 # Rerun is imported when the monitor runs, not when `flexform` builds its parser
 # (importing it costs ~0.5 s on every other subcommand).

@@ -20,6 +20,7 @@ import socket
 import sys
 import time
 
+from common.env import ENV_CONNECT
 from common.topics import ROOT
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_READY = 0, 2, 3
@@ -105,7 +106,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     at = schedule([r.log_time for r in recs], speed)
     connect = [args.connect] if args.connect else None
     listen = None
-    if connect is None and not os.environ.get("FLEXFORM_ZENOH_CONNECT"):
+    if connect is None and not os.environ.get(ENV_CONNECT):
         listen = [f"tcp/127.0.0.1:{free_port()}"]
         connect = []
     with Bus("replay", ns, connect=connect, listen=listen) as bus:

@@ -30,7 +30,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from common.messages import MESSAGE_TYPES, Message, MessageError, decode, schema, type_for_key
-from common.node import Histogram
+from common.stats import Histogram
 
 META_RUN = "flexform"  # metadata record: scenario, stack, seed, versions, commit
 META_SEQ = "flexform.seq"  # metadata record written at finish: per-channel counts and gaps

@@ -22,11 +22,17 @@ from pathlib import Path
 
 from common.bus import Bus
 from common.config import resolve_scenario_path
-from common.node import ENV_RUN_DIR, Histogram, StatsFile, load_or_exit, node_parser, setup_logging
+from common.dataflow import In, Ports
+from common.env import ENV_RUN_DIR, ENV_STACK_FILE
+from common.node import load_or_exit, node_parser, setup_logging
+from common.stats import Histogram, StatsFile
+from common.topics import RECORDER
 from services.recorder.core import CHUNK_SIZE, RecorderCore, open_next_segment
 
-SERVICE = "recorder"
-ENV_STACK_FILE = "FLEXFORM_STACK_FILE"
+SERVICE = RECORDER
+# Every message of the namespace: an observer, needed by nobody; its samples take their own path
+# (the receive time stamped on Zenoh's thread), not common.dataflow.Node's.
+PORTS = Ports(RECORDER, inputs={"all": In("all", None)})
 REPO = Path(__file__).resolve().parents[2]
 PACKAGES = ("flexform", "eclipse-zenoh", "cvxpy", "numpy", "pymunk", "mcap", "msgspec")
 BACKLOG_WARN = 50_000  # queued payloads: the recorder is falling behind

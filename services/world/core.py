@@ -19,6 +19,7 @@ import numpy as np
 import pymunk
 import pymunk.batch as pb
 
+from common import messages
 from common.braking import brake
 from common.config import ConfigError, Scenario
 
@@ -349,3 +350,34 @@ def _centres(states: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     C.real = [p[0] for p, _ in states]
     C.imag = [p[1] for p, _ in states]
     return C
+
+
+def _finite(x: float) -> float | None:  # JSON has no inf: "undefined" is None
+    return float(x) if np.isfinite(x) else None
+
+
+def truth_message(world: World, tr: Truth) -> messages.Truth:
+    """world/truth of this tick: ground truth for observers (the books, the recorder, viewers)."""
+    P, _ = world.odom()
+    Q = [o.state(world.t)[0].tolist() for o in world.scenario.obstacles]
+    return messages.Truth(
+        tick=tr.tick, t=tr.t, min_dist_agent_agent=_finite(tr.d_min_agent),
+        min_dist_agent_obstacle=_finite(tr.d_min_obstacle), max_pair_dist=_finite(tr.d_max_pair),
+        contact_agent_agent=len(tr.robot_robot), contact_agent_obstacle=len(tr.robot_obstacle),
+        contact_object_obstacle=len(tr.object_obstacle), max_strain=float(tr.max_strain),
+        robots=P.T.tolist(), obstacles=Q)
+
+
+def sheet_layout(world: World) -> tuple[int, int, list]:
+    """(nx, ny, springs) of world/sheet: a grid sheet as nx x ny (its springs implied), a meshed
+    one as n x 1 with its springs. The same every tick: computed once."""
+    if world.sheet.grid:
+        return (*world.sheet.grid, [])
+    return world.sheet.n_particles, 1, world.sheet.edges.tolist()
+
+
+def sheet_message(world: World, layout: tuple[int, int, list]) -> messages.Sheet:
+    nx, ny, springs = layout
+    X, strain = world.sheet_state()
+    return messages.Sheet(tick=world.tick, t=world.t, nx=nx, ny=ny, positions=X.tolist(),
+                          strain_max=float(max(strain.max(), 0.0)), strains=strain.tolist(), springs=springs)

@@ -15,7 +15,7 @@ from common.config import load_scenario
 from common.messages import Track, Tracks
 from services.controller.cbf_rows import BIG, Obstacles, RowBuilder
 from services.controller.core import Controller
-from services.controller.node import largest_eigenvalue_2x2, obstacles_from_tracks
+from services.controller.stale import largest_eigenvalue_2x2, obstacles_from_tracks
 
 
 def eig_max(C):

@@ -1,11 +1,11 @@
-"""common.node.CpuLatency: a PM QoS request held while the object lives, or a stated reason."""
+"""common.sched.CpuLatency: a PM QoS request held while the object lives, or a stated reason."""
 
 import os
 import sys
 
 import pytest
 
-from common.node import CPU_LATENCY_DEVICE, CpuLatency
+from common.sched import CPU_LATENCY_DEVICE, CpuLatency
 
 
 def read_request(path: str) -> int:

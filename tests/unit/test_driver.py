@@ -240,7 +240,7 @@ def test_digest_chain_checkpoints_equal_an_eager_running_sha256():
     import hashlib
     from collections import deque
 
-    from services.driver.node import DigestChain
+    from common.stats import DigestChain
 
     for n, keep in [(0, 5), (3, 5), (5, 5), (6, 5), (23, 5)]:
         chain, eager, kept = DigestChain(keep=keep), hashlib.sha256(), deque(maxlen=keep)

@@ -1,4 +1,4 @@
-"""common.node.apply_rt_priority: SCHED_RR for a node and every thread it starts, or a
+"""common.sched.apply_rt_priority: SCHED_RR for a node and every thread it starts, or a
 stated refusal; bad values are errors. Each case runs in a child so pytest keeps its policy."""
 
 import os
@@ -8,12 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from common.node import ENV_RT_PRIORITY, apply_rt_priority
+from common.env import ENV_RT_PRIORITY
+from common.sched import apply_rt_priority
 
 REPO = Path(__file__).resolve().parents[2]
 CHILD = """
 import os, sys, threading
-from common.node import apply_rt_priority
+from common.sched import apply_rt_priority
 got = apply_rt_priority(sys.argv[1])
 seen = {}
 t = threading.Thread(target=lambda: seen.update(policy=os.sched_getscheduler(0)))

@@ -1,11 +1,11 @@
-"""common.node.Window / Hops: the percentiles a node reports, as numpy computes them."""
+"""common.stats.Window / Hops: the percentiles a node reports, as numpy computes them."""
 
 import time
 
 import numpy as np
 import pytest
 
-from common.node import Histogram, Hops, Window
+from common.stats import Histogram, Hops, Window
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 49, 50, 51, 137])

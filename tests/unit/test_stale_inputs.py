@@ -7,7 +7,7 @@ import pytest
 
 from common.braking import braking_distance
 from common.messages import Track, Tracks
-from services.controller.node import median_ticks, obstacles_from_tracks, predict_state
+from services.controller.stale import median_ticks, obstacles_from_tracks, predict_state
 
 DT, ALPHA = 0.01, 5.0
 
