@@ -41,8 +41,8 @@ from common.messages import Event
 from common.metrics import RunMetrics, tick_stats
 from common.scene_check import target_problems
 from common.sched import CpuLatency, set_rt_priority
-from deploy.graph import check_stack
 from common.verdict import held, run_exit_code
+from deploy.graph import check_stack
 from tools.sim import SCHEMA_VERSION
 
 EXIT_OK, EXIT_UNSAFE, EXIT_BAD_INPUT, EXIT_SERVICE_FAILED = 0, 1, 2, 3
