@@ -22,7 +22,9 @@ counted in ``bus.rejected[key]`` and logged (rate-limited), never raised. One
 subscription per bus may be its waker (``subscribe(..., wake=True)``, the node's main
 input): its samples skip the callback thread, the loop sleeps in its Zenoh channel,
 and every other wake-up (samples of other subscriptions, stop, presence, timeouts)
-kicks that channel with a local DELETE (``Bus._raise``, ``Alarm``).
+kicks that channel with a local DELETE (``Bus._raise``; from a Zenoh callback the alarm
+thread makes it, ``Bus._raise_from_callback``: no Zenoh call is ever made on a callback's
+thread, common.wake).
 
 Receive filter and fault layer: every decoded message goes through
 ``filter(key, msg, now) -> [(deliver_at, msg), ...]``; an empty list drops it,
@@ -58,7 +60,6 @@ from __future__ import annotations
 import heapq
 import itertools
 import logging
-import math
 import os
 import signal
 import threading
@@ -76,6 +77,7 @@ from common.messages import FaultPolicyMsg, Message, MessageError, decode, encod
 from common.presence import AliveWatch
 from common.receive import MAX_TICKS_AHEAD, NodeFaults, TickGuard
 from common.topics import Kind, Topics, parse_key, validate_service
+from common.wake import Alarm, Wake, callback, no_zenoh_here
 from common.zenoh_conf import (
     close_at_exit,
     endpoints,
@@ -97,90 +99,6 @@ ReceiveFilter = Callable[[str, Message, float], Iterable[tuple[float, Message]]]
 def deliver_now(key: str, msg: Message, now: float) -> list[tuple[float, Message]]:
     """Default receive filter: every message, immediately."""
     return [(now, msg)]
-
-
-class Wake:
-    """A flag the node loop sleeps on until Zenoh's thread (or a signal) raises it.
-
-    threading.Event's semantics on one bare lock (held = not raised): raising and sleeping
-    are single C calls, where Event runs a Condition in Python on both threads. A small
-    gain (paper-s1 lockstep, 3 alternating pairs: 3.07/3.04/3.06 -> 3.07/3.11/3.09), on
-    every message every node receives.
-    """
-
-    __slots__ = ("_lock",)
-
-    def __init__(self):
-        self._lock = threading.Lock()
-        self._lock.acquire()
-
-    def set(self) -> bool:
-        """Raise the flag; True if this call raised it (it was lowered)."""
-        try:
-            self._lock.release()
-            return True
-        except RuntimeError:  # already raised
-            return False
-
-    def clear(self) -> None:
-        self._lock.acquire(blocking=False)
-
-    def is_set(self) -> bool:
-        return not self._lock.locked()
-
-    def wait(self, timeout: float | None = None) -> bool:
-        """Sleep until raised or timeout s (None: forever); True if raised. Stays raised."""
-        if not self._lock.acquire(timeout=-1 if timeout is None else max(timeout, 0.0)):
-            return False
-        self.set()
-        return True
-
-
-class Alarm:
-    """Raises the bus's wake flag when a timed wait on a Zenoh channel runs out.
-
-    A loop blocked in a Zenoh channel's ``recv`` (the bus's waker, see ``Bus.subscribe``)
-    has no timeout of its own; this thread gives it one. ``arm(due)`` before blocking,
-    ``disarm()`` after. The thread is only woken when a wait ends sooner than the one it
-    sleeps for: a lockstep loop arming ever later deadlines costs it one wake-up per
-    deadline, not one per wait.
-    """
-
-    def __init__(self, fire: Callable[[], object]):
-        self._fire = fire
-        self._cond = threading.Condition(threading.Lock())
-        self._due = math.inf  # monotonic s at which the current wait ends
-        self._target = math.inf  # when the thread wakes next
-        self._closed = False
-        self._thread = threading.Thread(target=self._run, name="flexform-alarm", daemon=True)
-        self._thread.start()
-
-    def arm(self, due: float) -> None:
-        with self._cond:
-            self._due = due
-            if due < self._target:
-                self._cond.notify()
-
-    def disarm(self) -> None:
-        self._due = math.inf  # a stale fire only costs the loop one empty poll
-
-    def close(self) -> None:
-        with self._cond:
-            self._closed = True
-            self._cond.notify()
-        self._thread.join(timeout=1.0)
-
-    def _run(self) -> None:
-        with self._cond:
-            while not self._closed:
-                left = self._due - time.monotonic()
-                if left <= 0:
-                    self._due = math.inf
-                    self._fire()
-                    continue
-                self._target = self._due
-                self._cond.wait(None if left == math.inf else left)
-                self._target = math.inf
 
 
 class Delivery(NamedTuple):
@@ -218,6 +136,7 @@ class Publisher:
         if self._robot is not None and robot is not None and robot != self._robot:
             raise ValueError(f"{self.key} is robot {self._robot}'s key, message says robot {robot}")
         sent = msgspec.structs.replace(msg, stamp_ns=time.time_ns(), seq=self._seq)
+        no_zenoh_here("put")
         self._pub.put(encode(sent))
         self._seq += 1
         return sent
@@ -279,12 +198,14 @@ class Subscription:
             self._sub = self._chan
         else:
             self._chan = None
-            self._sub = bus.session.declare_subscriber(key_expr, self._on_sample)
+            self._sub = bus.session.declare_subscriber(key_expr, callback(self._on_sample))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        # Zenoh's thread: copy the bytes out and wake the node loop; no decoding, no Zenoh calls.
+        # Zenoh's thread: copy the bytes out and wake the node loop; no decoding, no Zenoh calls
+        # (a kick of the waker's channel is made by the alarm thread: Bus._raise_from_callback).
         if sample.kind == zenoh.SampleKind.PUT:
-            self.push(str(sample.key_expr), sample.payload.to_bytes())
+            self._queue(str(sample.key_expr), sample.payload.to_bytes())
+            self._bus._raise_from_callback()
 
     def push(self, key: str, data: bytes) -> None:
         """Queue a raw payload as if it had just crossed Zenoh on key (thread safe)."""
@@ -490,12 +411,15 @@ class Bus:
         self._subs.append(sub)
         if wake:
             self._waker, self._kick_key = sub, kick
-            self._alarm = Alarm(self._raise)
+            self._alarm = Alarm(self._raise, self._kick)
         return sub
 
     def watch_alive(self, pattern: str = "*") -> AliveWatch:
         """Watch liveliness tokens alive/<pattern>; pattern is one chunk, "*" or e.g. "driver-*"."""
-        watch = AliveWatch(self, pattern)
+        # Not cut short by a stop request: a stopping supervisor waits for its children to go.
+        watch = AliveWatch(self.session, self.topics.alive("x")[:-1], pattern, self._presence_changed,
+                           lambda done, timeout: self._wait(lambda: done() or [], timeout, announce=False,
+                                                            stoppable=False, presence=False))
         self._watches.append(watch)
         return watch
 
@@ -621,13 +545,31 @@ class Bus:
             self._alarm.disarm()
 
     def _raise(self) -> None:
-        """Wake the node loop (any thread, or a signal handler): raise the flag and, if this
-        raised it and the loop sleeps in a Zenoh channel, kick that channel."""
-        if self._wake.set() and self._kick_key is not None and not self._session_closed:
-            try:
-                self.session.delete(self._kick_key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
-            except Exception as e:  # closing: the loop is not sleeping in the channel any more
-                log.debug("service=%s event=kick_failed error=%s", self.service, e)
+        """Wake the node loop (any thread but a Zenoh callback's, or a signal handler): raise the
+        flag and, if this raised it and the loop sleeps in a Zenoh channel, kick that channel."""
+        if self._wake.set() and self._kick_key is not None:
+            self._kick()
+
+    def _presence_changed(self) -> None:
+        """A liveliness token came or went (Zenoh's callback thread): the loop re-checks who is alive."""
+        self._presence.set()
+        self._raise_from_callback()
+
+    def _raise_from_callback(self) -> None:
+        """_raise for a Zenoh callback: the kick (a Zenoh call) is the alarm thread's to make.
+        One more thread hop, only when the loop sleeps in the waker's channel."""
+        if self._wake.set() and self._alarm is not None:
+            self._alarm.kick()
+
+    def _kick(self) -> None:
+        """A local DELETE on the waker's key: the loop sleeping in its channel wakes up."""
+        if self._session_closed:
+            return
+        try:
+            no_zenoh_here("delete")
+            self.session.delete(self._kick_key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        except Exception as e:  # closing: the loop is not sleeping in the channel any more
+            log.debug("service=%s event=kick_failed error=%s", self.service, e)
 
     @property
     def received(self) -> dict[str, int]:

@@ -38,6 +38,7 @@ from enum import StrEnum
 
 from common.stats import Hops, StatsFile, fault_counts
 from common.topics import ROBOT_TOPICS, Topics, robot_service
+from common.wake import VIOLATIONS
 
 
 class Role(StrEnum):
@@ -159,7 +160,8 @@ class Node:
         """<run>/stats/<name>.json: build()'s counters and the bus's, at most once a second."""
         bus = self.bus
         self.stats_file.write(lambda: {"service": self.name, **build(), "rejected": dict(bus.rejected),
-                                       "faults": fault_counts(bus), "hops_ms": self.hops.summary()}, force)
+                                       "faults": fault_counts(bus), "hops_ms": self.hops.summary(),
+                                       "zenoh_calls_on_callbacks": len(VIOLATIONS)}, force)
 
     # -- publishing -----------------------------------------------------------------------
     def publish(self, port: str, msg):

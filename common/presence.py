@@ -1,37 +1,39 @@
-"""Presence of services from their liveliness tokens alive/<service> (common.bus)."""
+"""Presence of services from their liveliness tokens alive/<service> (used by common.bus)."""
 
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterable
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Iterable
 
 import zenoh
 
-if TYPE_CHECKING:
-    from common.bus import Bus
+from common.wake import callback
 
 
 class AliveWatch:
-    """Presence of services from their liveliness tokens (history included)."""
+    """Presence of services from their liveliness tokens (history included).
 
-    def __init__(self, bus: Bus, pattern: str):
-        self._bus = bus
-        self._prefix = bus.topics.alive("x")[:-1]
+    ``on_change()`` is called on Zenoh's callback thread when a token comes or goes (it may make
+    no Zenoh call); ``wait(done, timeout)`` is how the owner blocks until done() holds (the
+    bus's loop sleep, so a presence change wakes it).
+    """
+
+    def __init__(self, session, prefix: str, pattern: str, on_change: Callable[[], object],
+                 wait: Callable[[Callable[[], bool], float], object]):
+        self._prefix, self._on_change, self._wait = prefix, on_change, wait
         self._events: deque[tuple[str, bool]] = deque()
         self._alive: set[str] = set()
         if "/" in pattern:
             raise ValueError(f"alive pattern {pattern!r} must be one key chunk")
         if pattern != "*" and "$*" not in pattern:
             pattern = pattern.replace("*", "$*")  # Zenoh spells a wildcard inside a chunk "$*"
-        self._sub = bus.session.liveliness().declare_subscriber(
-            self._prefix + pattern, self._on_sample, history=True)
+        self._sub = session.liveliness().declare_subscriber(prefix + pattern, callback(self._on_sample),
+                                                            history=True)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         service = str(sample.key_expr)[len(self._prefix):]
         self._events.append((service, sample.kind == zenoh.SampleKind.PUT))
-        self._bus._presence.set()
-        self._bus._raise()
+        self._on_change()
 
     def poll(self) -> list[tuple[str, bool]]:
         """Changes since the last poll as (service, present), oldest first."""
@@ -51,9 +53,7 @@ class AliveWatch:
         """Wait until every service is present (or, present=False, gone); False on timeout."""
         wanted = set(services)
         done = (lambda: wanted <= self.alive) if present else (lambda: not wanted & self.alive)
-        # Not cut short by a stop request: a stopping supervisor waits for its children to go.
-        return bool(self._bus._wait(lambda: done() or [], timeout, announce=False, stoppable=False,
-                                    presence=False))
+        return bool(self._wait(done, timeout))
 
     def undeclare(self) -> None:
         self._sub.undeclare()

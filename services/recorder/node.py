@@ -27,6 +27,7 @@ from common.env import ENV_RUN_DIR, ENV_STACK_FILE
 from common.node import load_or_exit, node_parser, setup_logging
 from common.stats import Histogram, StatsFile
 from common.topics import RECORDER
+from common.wake import callback
 from services.recorder.core import CHUNK_SIZE, RecorderCore, open_next_segment
 
 SERVICE = RECORDER
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
 
     with Bus(SERVICE, args.ns) as bus:
         bus.install_signal_handlers()
-        sub = bus.session.declare_subscriber(bus.topics.all(), on_sample)
+        sub = bus.session.declare_subscriber(bus.topics.all(), callback(on_sample))
         try:
             bus.announce()  # after the subscription: "alive" implies "listening"
             log.info("event=start pid=%d file=%s segment=%d mode=%s flush_s=%g", os.getpid(), path, segment,

@@ -1,11 +1,11 @@
-"""common.bus.Wake: threading.Event's semantics on one lock (the node loop's sleep), and Alarm."""
+"""common.wake.Wake: threading.Event's semantics on one lock (the node loop's sleep), and Alarm."""
 
 import threading
 import time
 
 import pytest
 
-from common.bus import Alarm, Wake
+from common.wake import Alarm, Wake
 
 
 def test_raised_stays_raised_until_cleared():
