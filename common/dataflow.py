@@ -37,7 +37,8 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 from common.stats import Hops, StatsFile, fault_counts
-from common.topics import ROBOT_TOPICS, Topics, robot_service
+from common.topics import ROBOT_TOPICS, robot_service
+from common.topics import relative as relative_key
 from common.wake import VIOLATIONS
 
 
@@ -230,10 +231,6 @@ class Node:
 
 
 # -- the graph --------------------------------------------------------------------------------
-
-def relative_key(topic: str) -> str:
-    """A topic's key under flexform/<ns>/ ("robot/*/cmd" for a per-robot one)."""
-    return getattr(Topics("ns"), topic)().split("/", 2)[2]
 
 
 @dataclass(frozen=True)

@@ -39,8 +39,10 @@ from pathlib import Path
 import zenoh
 
 from common.config import ConfigError, _Reader, read_toml
+from common.topics import relative
 
-PROTECTED = ("admin/faults", "world/truth", "world/events", "controller/status", "supervisor/events")
+# never faulted: the policy channel, the observers' ground truth, the run's end, the supervisor's
+PROTECTED = tuple(relative(t) for t in ("faults", "truth", "events", "status", "supervisor_events"))
 BLOCK = 4096  # Gilbert-Elliott chain restarts every BLOCK seqs (bounded, pure)
 MAX_UNITS = 1e6  # longest delay, jitter or reorder step (ticks or ms)
 MAX_TICK = 2**53

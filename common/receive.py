@@ -25,6 +25,7 @@ from common.config import ConfigError
 from common.env import ENV_FAULTS, ENV_RUN_DIR, ENV_SEED
 from common.faults import FaultLayer, check_key, load_faults, make_policy
 from common.messages import FaultPolicyMsg, MessageError
+from common.topics import relative
 
 log = logging.getLogger("flexform.bus")
 
@@ -71,7 +72,7 @@ class NodeFaults(FaultLayer):
 
     def apply(self, msg: FaultPolicyMsg) -> None:
         """One admin/faults message; ConfigError if its key or parameters are bad."""
-        source = f"admin/faults seq {msg.seq}"
+        source = f"{relative('faults')} seq {msg.seq}"
         if msg.op == "set":
             pol = make_policy(msg.key_expr, msg.params, source)
             if self.set(pol):  # False: a repeat (the CLI resends until every node confirms)

@@ -70,6 +70,12 @@ RECORDER = "recorder"
 SUPERVISOR = "supervisor"
 
 
+def relative(topic: str, i: int | None = None) -> str:
+    """The key of a Topics method under flexform/<ns>/: relative("cmd") = "robot/*/cmd"."""
+    make = getattr(Topics("ns"), topic)
+    return (make(i) if topic in ROBOT_TOPICS else make()).split("/", 2)[2]
+
+
 def robot_service(name: str, i: int | None) -> str:
     """<name>-<i>: the process of robot i (None: the pattern <name>-* of all of them)."""
     return f"{name}-{'*' if i is None else i}"

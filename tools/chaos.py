@@ -63,11 +63,13 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from common.topics import CONTROLLER, driver, relative
+
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ("paper-s1", "paper-s2")
 DROPS = (0.0, 0.1, 0.3)
 DELAYS = (0, 3, 10)
-KEYS = ("robot/*/state", "robot/*/cmd", "obstacles/tracks")
+KEYS = (relative("state"), relative("cmd"), relative("tracks"))
 QUICK = (("paper-s1", 0.1, 3, None), ("paper-s2", 0.3, 10, 6.0))  # (scenario, drop, delay, t_max)
 RUN_TIMEOUT_S = 900.0
 
@@ -76,11 +78,11 @@ RT_SCENARIOS = ("paper-s1", "paper-s2", "hexagon-gap")
 RT_DROPS = (0.0, 0.1, 0.3)
 RT_DELAYS_MS = (0, 10, 30)
 RT_JITTER = 0.5  # jitter = this x delay (ms, uniform +-)
-RT_KEYS = ("robot/*/state", "robot/*/cmd")
+RT_KEYS = (relative("state"), relative("cmd"))
 ACTION_AT_S = 10.0  # sim s into the run
 STOP_S = 2.0  # SIGSTOP lasts this long (wall s)
 # (scenario, kind, service): one SIGSTOP and one kill -9 of a driver, each scenario's own seed
-RT_QUICK = (("paper-s1", "sigstop", "driver-1"), ("paper-s2", "kill9", "driver-2"))
+RT_QUICK = (("paper-s1", "sigstop", driver(1)), ("paper-s2", "kill9", driver(2)))
 SIGNALS = {"kill9": signal.SIGKILL, "sigstop": signal.SIGSTOP}
 
 
@@ -374,9 +376,9 @@ def realtime_plan(scenarios: list[str], seeds: list[int] | None, rows: str, quic
             if rows in ("all", "faults"):
                 out += [_rt_item(name, seed, drop=d, delay_ms=k) for d in RT_DROPS for k in RT_DELAYS_MS]
             if rows in ("all", "kills"):
-                drivers = [f"driver-{i}" for i in range(sc.n)]
+                drivers = [driver(i) for i in range(sc.n)]
                 out += [_rt_item(name, seed, action=("kill9", s)) for s in drivers]
-                out += [_rt_item(name, seed, action=("kill9", "controller"))]
+                out += [_rt_item(name, seed, action=("kill9", CONTROLLER))]
                 out += [_rt_item(name, seed, action=("sigstop", s)) for s in drivers]
     return out
 
@@ -501,7 +503,7 @@ def _rt_expect(rec: dict, s: dict, sc) -> tuple[bool, str, dict | None]:
             why.append(f"{rec['violations']} violation ticks")
         if not rec["reached"]:
             why.append("target not reached")
-        m = re.fullmatch(r"driver-(\d+)", done["service"])
+        m = re.fullmatch(driver(None).replace("*", r"(\d+)"), done["service"])
         if m and "at_s" in done:
             robot, at = int(m.group(1)), done["at_s"]
             # an interval of that robot opened around the action (the sim time of the action is read

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from common.config import ConfigError
+from common.topics import CONTROLLER
 from common.verdict import EXIT_BAD_INPUT, run_exit_code
 
 
@@ -81,7 +82,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     if out.exists() and any(out.iterdir()):
         raise ConfigError(str(out), "--out", "run folder exists and is not empty (nothing is overwritten)")
     ns = args.ns or f"run-{secrets.token_hex(3)}"
-    extra = {"controller": ["--backend", args.backend]} if args.backend else {}
+    extra = {CONTROLLER: ["--backend", args.backend]} if args.backend else {}
     from dataclasses import replace
 
     from common.config import ProcessSpec
@@ -166,7 +167,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return bench.main(args)
 
 
-# the controller's QP backends, default first (services.controller.qp.BACKENDS / DEFAULT_BACKEND,
+# the controller's QP backends, default first (services.controller.backends.BACKENDS / DEFAULT_BACKEND,
 # spelled here too so `flexform --help` need not import CVXPY; a unit test keeps them equal)
 BACKEND_NAMES = ("cvxpy-param", "cvxpy", "daqp")
 UNSAFE_START_HELP = ("run even if the start breaks a CBF bound (robots closer than cbf.d_min_agent or "

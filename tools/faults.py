@@ -31,6 +31,7 @@ from pathlib import Path
 from common.config import ConfigError
 from common.env import ENV_CONNECT
 from common.faults import FaultPolicy, check_key, make_policy, parse_assignments
+from common.topics import WORLD
 
 EXIT_OK, EXIT_NOT_APPLIED, EXIT_BAD_INPUT = 0, 1, 2
 WAIT_S = 10.0
@@ -103,7 +104,7 @@ def _send(bus, msg, run: Path | None, ns: str, connect) -> int:
     # who must confirm: every node of the run with a fault layer (it wrote its policy file
     # at start) that is alive; liveliness history may take a moment to arrive
     layered = {f.stem for f in (run / "faults").glob("*.json")} if run is not None else set()
-    alive.wait_for(layered or {"world"}, 3.0)
+    alive.wait_for(layered or {WORLD}, 3.0)
     services = sorted(s for s in alive.alive if not s.startswith("faults-cli-")
                       and (run is None or s in layered))
     t0 = time.time_ns()

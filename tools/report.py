@@ -3,7 +3,7 @@
 Reads the recording (a run folder's segments in order, or one .mcap), the
 scenario and stack text from its "flexform" metadata record, and recomputes the
 summary.json safety/convergence fields with the supervisor's own bookkeeping
-(``deploy.supervisor.Books`` over world/truth, controller/status, world/events),
+(``deploy.run_summary.Books`` over world/truth, controller/status, world/events),
 fed in tick order so the result does not depend on receive interleaving: a
 replayed run gives the same metrics.json as the original. Writes metrics.json,
 recording.json (segments, seq gaps, truncation) and the PNG figures of
@@ -21,6 +21,7 @@ from pathlib import Path
 
 from common.config import ConfigError, Scenario, load_scenario, parse_scenario
 from common.messages import ControllerStatus, Event, Message, MessageError, Sheet, Target, Truth
+from common.topics import SUPERVISOR
 
 EXIT_OK, EXIT_DISAGREE, EXIT_BAD_INPUT = 0, 1, 2
 WANTED = (Truth, ControllerStatus, Event, Sheet, Target)
@@ -99,7 +100,7 @@ def load_run(path: str | Path, scenario: str | None = None) -> RunData:
 
 def run_metrics(run: RunData) -> dict:
     """The summary.json safety/convergence fields, from the recorded messages alone."""
-    from deploy.supervisor import Books
+    from deploy.run_summary import Books
 
     # the run ends where the world said it did; a recording from before the world ended runs
     # (no "end" event) is judged by the books' own hold rule and t_max, as it was then
@@ -149,7 +150,7 @@ def recording_account(run_dir: Path) -> dict | None:
         summary = json.loads((run_dir / "summary.json").read_text())
         services = summary["stack"]["services"]
         processes = [(name, pid) for name, v in services.items() for pid in v.get("pids", [])]
-        processes += [(d["service"], d["pid"]) for d in ledgers if d["service"] == "supervisor"]
+        processes += [(d["service"], d["pid"]) for d in ledgers if d["service"] == SUPERVISOR]
     except (OSError, ValueError, KeyError, TypeError):
         processes = [(d["service"], d["pid"]) for d in ledgers]
     return account_run(run_dir, processes)

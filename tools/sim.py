@@ -18,10 +18,10 @@ from common.config import Scenario
 from common.metrics import RunMetrics, tick_stats
 from common.scene_check import target_problems
 from common.verdict import HoldRule, why_not_reached
+from deploy.run_summary import SCHEMA_VERSION
 from services.controller.cbf_rows import KINDS, Obstacles
 from services.controller.core import Controller
 
-SCHEMA_VERSION = 1
 FALLBACK_CODE = {"": 0, "slack": 1, "brake": 2}
 OBSTACLE_KINDS = ("agent_obstacle", "virtual_obstacle")
 

@@ -20,9 +20,9 @@ from common.braking import brake
 from common.config import Scenario
 from common.formation import NominalController
 from common.object_model import virtual_weights
+from services.controller.backends import make_backend
 from services.controller.cbf_rows import KINDS, Obstacles, RowBuilder
 from services.controller.detour import Detour
-from services.controller.qp import make_backend
 
 # reached (summary.json): gamma (eq 3) < 1e-3, |e_g| < 0.05 m, |e_s| < 0.01, |e_theta| < 0.01 rad
 REACHED = {"gamma": 1e-3, "e_g": 0.05, "e_s": 0.01, "e_theta": 0.01}

@@ -44,9 +44,9 @@ PORTS = Ports(CONTROLLER, inputs={
 def main(argv: list[str] | None = None) -> int:
     # the QP stack (scipy, daqp) here, not at import: `flexform graph` and the supervisor's check
     # read PORTS without it
+    from services.controller.backends import BACKENDS
     from services.controller.control_status import ControlStatus
     from services.controller.core import Controller
-    from services.controller.qp import BACKENDS
     from services.controller.stale import (
         CommandHistory,
         current_states,

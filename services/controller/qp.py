@@ -191,21 +191,3 @@ class DaqpQP:
             return QPResult(False, None, f"daqp exitflag {flag}", ms)
         x = np.asarray(x)
         return QPResult(True, x[: self.n], "optimal", ms, x[self.n:])
-
-
-def _cvxpy_param(M: np.ndarray, alpha: np.ndarray, slack_weight: float):
-    from services.controller.qp_param import CvxpyParamQP  # imports this module
-
-    return CvxpyParamQP(M, alpha, slack_weight)
-
-
-BACKENDS = {"cvxpy": CvxpyQP, "cvxpy-param": _cvxpy_param, "daqp": DaqpQP}
-DEFAULT_BACKEND = "cvxpy-param"  # the card's: CVXPY-parameterized, Clarabel-solved
-
-
-def make_backend(name: str, M: np.ndarray, alpha: np.ndarray, slack_weight: float):
-    try:
-        cls = BACKENDS[name]
-    except KeyError:
-        raise ValueError(f"unknown QP backend {name!r}; expected one of {', '.join(BACKENDS)}") from None
-    return cls(M, alpha, slack_weight)

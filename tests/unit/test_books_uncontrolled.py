@@ -1,4 +1,4 @@
-"""deploy.supervisor.Books: ControllerStatus.uncontrolled -> per-robot intervals with the smallest
+"""deploy.run_summary.Books: ControllerStatus.uncontrolled -> per-robot intervals with the smallest
 distance to any other robot during them (issue 18), in summary.json and the console table."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import pytest
 
 from common.config import load_scenario
 from common.messages import ControllerStatus, MessageError, Truth, decode, encode
-from deploy.supervisor import Books
+from deploy.run_summary import Books
 from tools.stack_report import summary_table, uncontrolled_line
 
 DT = 0.01

@@ -86,7 +86,7 @@ def test_polygon_distances_broadcast_over_leading_axes():
 
 def test_the_supervisors_books_batch_truths_without_changing_a_figure():
     from common.messages import Truth
-    from deploy.supervisor import Books
+    from deploy.run_summary import Books
 
     sc = load_scenario("paper-s2")
     rng = np.random.default_rng(5)

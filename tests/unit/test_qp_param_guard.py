@@ -137,7 +137,7 @@ def test_clarabel_updates_in_place():
 
 
 def test_the_cli_offers_the_backends_with_the_default_first():
-    from services.controller.qp import BACKENDS, DEFAULT_BACKEND
+    from services.controller.backends import BACKENDS, DEFAULT_BACKEND
     from tools.cli import BACKEND_NAMES
 
     assert set(BACKEND_NAMES) == set(BACKENDS) and BACKEND_NAMES[0] == DEFAULT_BACKEND

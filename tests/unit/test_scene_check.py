@@ -13,7 +13,7 @@ import pytest
 from common.config import SCENARIO_DIR, load_scenario
 from common.formation import NominalController
 from common.scene_check import check_scene, start_problems, target_positions, target_problems
-from deploy.supervisor import Books
+from deploy.run_summary import Books
 from tools.cli import main
 
 PAPER_S1 = (SCENARIO_DIR / "paper-s1.toml").read_text()

@@ -10,7 +10,7 @@ import pytest
 from common.config import SCENARIO_DIR, load_scenario
 from common.messages import ControllerStatus, Event, Truth
 from common.verdict import HoldRule, held, run_exit_code
-from deploy.supervisor import Books
+from deploy.run_summary import Books
 from tools.cli import main
 
 PAPER_S1 = (SCENARIO_DIR / "paper-s1.toml").read_text()
