@@ -101,6 +101,10 @@ def deliver_now(key: str, msg: Message, now: float) -> list[tuple[float, Message
     return [(now, msg)]
 
 
+def _ignore(sample) -> None:
+    """The handshake subscriber's callback: nothing is ever put on a hello key."""
+
+
 class Delivery(NamedTuple):
     key: str
     msg: Message
@@ -353,6 +357,8 @@ class Bus:
         self._watches: list[AliveWatch] = []
         self._pubs: list[Publisher] = []
         self._token = None
+        self._hello = None  # the handshake subscriber (hello)
+        self._hello_pubs: list = []  # and publishers (wait_heard_by)
         self._closed = False
         self._session_closed = False
         self._close_lock = threading.Lock()
@@ -422,6 +428,26 @@ class Bus:
                                                             stoppable=False, presence=False))
         self._watches.append(watch)
         return watch
+
+    def hello(self) -> None:
+        """Declare this service's handshake subscriber (after every data subscription): a peer
+        whose publisher on hello/<service> matches it knows every subscription declared before
+        it has reached that peer (``wait_heard_by``)."""
+        if self._hello is None:
+            self._hello = self.session.declare_subscriber(self.topics.hello(self.service), callback(_ignore))
+
+    def wait_heard_by(self, services: Iterable[str], timeout: float) -> list[str]:
+        """Wait until each service's hello subscriber matches a publisher of ours (its subscriptions
+        have reached this process, so what we publish for it reaches it); the ones still unheard
+        after timeout s."""
+        pubs = {s: self.session.declare_publisher(self.topics.hello(s)) for s in services}
+        self._hello_pubs += pubs.values()
+        deadline = time.monotonic() + timeout
+        while True:
+            missing = [s for s, p in pubs.items() if not p.matching_status.matching]
+            if not missing or time.monotonic() > deadline or self.stopping:
+                return missing
+            time.sleep(0.002)
 
     def announce(self) -> None:
         """Declare alive/<service>. Done after the subscriptions so "alive" implies "listening"."""
@@ -632,7 +658,8 @@ class Bus:
                 write_ledger(run_dir, self.service, self.published())
             except OSError as e:  # the run's account will say this process's counts are unknown
                 log.warning("service=%s event=ledger_failed error=%s", self.service, e)
-        for obj in [*self._subs, self._admin, *self._watches, *self._pubs, self._token]:
+        for obj in [*self._subs, self._admin, *self._watches, *self._pubs, self._hello, *self._hello_pubs,
+                    self._token]:
             try:
                 if obj is not None:
                     obj.undeclare()

@@ -31,6 +31,7 @@ draw it (`flexform graph`).
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -40,6 +41,8 @@ from common.stats import Hops, StatsFile, fault_counts
 from common.topics import ROBOT_TOPICS, robot_service
 from common.topics import relative as relative_key
 from common.wake import VIOLATIONS
+
+log = logging.getLogger("flexform.dataflow")
 
 
 class Role(StrEnum):
@@ -130,14 +133,27 @@ class Node:
         patterns = {f"{p.owner}-*" if (p.topic in ROBOT_TOPICS and not p.own) else p.owner
                     for p in ports.inputs.values() if p.role is Role.TICK}
         self._watch = {pat: bus.watch_alive(pat) for pat in sorted(patterns)}
+        bus.hello()  # after every subscription: a peer matching it has them all
 
     @property
     def stopping(self) -> bool:
         return self.bus.stopping
 
-    def announce(self) -> None:
-        """Declare this process alive (after every subscription: "alive" implies "listening")."""
+    def announce(self, consumers: str | Iterable[str] = (), timeout: float = 60.0) -> list[str]:
+        """Declare this process ready, its liveliness token, once every one of ``consumers`` has
+        heard it (the start-up handshake: their subscriptions have reached this process, so what
+        it publishes reaches them; ``Bus.wait_heard_by``), or after timeout s (a dead consumer must
+        not keep it from working: it is said in the log). "Alive" then implies "listening" and
+        "heard by whoever needs me". Returns the consumers not heard from."""
+        if isinstance(consumers, str):  # the command line's --consumers a,b,c
+            consumers = [c for c in consumers.split(",") if c]
+        consumers = list(consumers)
+        t0 = time.monotonic()
+        unheard = self.bus.wait_heard_by(consumers, timeout) if consumers else []
         self.bus.announce()
+        log.info("event=heard_by consumers=%d unheard=%s waited_ms=%.1f",
+                 len(consumers), unheard, (time.monotonic() - t0) * 1e3)
+        return unheard
 
     # -- receiving ------------------------------------------------------------------------
     def _ports(self, deliveries) -> list[tuple[str, object]]:

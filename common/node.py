@@ -72,7 +72,10 @@ def node_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="seed (default: the scenario's)")
     p.add_argument("--realtime", action="store_true", help="wall-clock mode (default lockstep)")
     p.add_argument("--ready-timeout", type=float, default=60.0,
-                   help="lockstep: wall seconds to wait for the other participants before tick 0")
+                   help="wall seconds to wait for the other participants (and for --consumers) at start")
+    p.add_argument("--consumers", default="", metavar="S,..",
+                   help="services that must hear this one before it says it is ready (its liveliness "
+                        "token); the supervisor passes them from the stack's graph")
     # Generous: a dead participant is noticed at once (its liveliness token goes); the deadline
     # only catches a live but stuck one, and must not fire on a merely slow, loaded machine,
     # or a lockstep run stops being reproducible (measured: 2 s fired at load 8 on 2 cores).

@@ -11,7 +11,7 @@ from __future__ import annotations
 import importlib
 
 from common.config import ConfigError, Stack
-from common.dataflow import Graph, Ports, Process
+from common.dataflow import Graph, Ports, Process, Role
 
 
 def ports_of(module: str) -> Ports | None:
@@ -31,6 +31,34 @@ def ports_of(module: str) -> Ports | None:
 
 def stack_graph(stack: Stack) -> Graph:
     return Graph([Process(sp.name, ports_of(sp.module)) for sp in stack.processes])
+
+
+def consumers(stack: Stack, n: int) -> dict[str, list[str]]:
+    """Per process (driver-<i> for a per-robot one): the processes that must hear it before it
+    says it is ready. Who takes one of its keys every tick, and the observers of every key that
+    the world waits for (the recorder: tick 0 must be in the recording)."""
+    procs = [(sp, ports_of(sp.module)) for sp in stack.processes]
+
+    def names(sp, ports) -> list[tuple[str, int | None]]:
+        return [(ports.name(i), i) for i in range(n)] if ports and ports.per_robot else [(sp.name, None)]
+
+    out: dict[str, list[str]] = {}
+    for sp, ports in procs:
+        for name, robot in names(sp, ports):
+            need: list[str] = []
+            for csp, cports in procs:
+                if cports is None or csp is sp:
+                    continue
+                for port in cports.inputs.values():
+                    if port.topic == "all" and csp.wait:
+                        need += [c for c, _ in names(csp, cports)]
+                    elif port.role is Role.TICK and port.owner == sp.name and ports and any(
+                            o.topic == port.topic for o in ports.outputs.values()):
+                        # a consumer of one robot's key hears only that robot's publisher
+                        need += [c for c, i in names(csp, cports)
+                                 if not (port.own and robot is not None and i != robot)]
+            out[name] = list(dict.fromkeys(need))
+    return out
 
 
 def check_stack(stack: Stack) -> None:

@@ -37,9 +37,9 @@ from common.env import (
 )
 from common.messages import Event
 from common.sched import CpuLatency, set_rt_priority
-from common.topics import CONTROLLER, RECORDER, SUPERVISOR, WORLD
+from common.topics import CONTROLLER, RECORDER, SUPERVISOR, WORLD, robot_service
 from common.verdict import run_exit_code
-from deploy.graph import check_stack
+from deploy.graph import check_stack, consumers
 from deploy.run_summary import Books, RunRecord, read_stats
 
 EXIT_OK, EXIT_UNSAFE, EXIT_BAD_INPUT, EXIT_SERVICE_FAILED = 0, 1, 2, 3
@@ -110,8 +110,11 @@ class Supervisor:
             common.append("--realtime")
         self.children: list[Child] = []
         extra_args = extra_args or {}
+
         def names(spec: ProcessSpec) -> list[str]:
-            return [f"{spec.name}-{i}" for i in range(scenario.n)] if spec.per_robot else [spec.name]
+            return [robot_service(spec.name, i) for i in range(scenario.n)] if spec.per_robot else [spec.name]
+
+        heard_by = consumers(stack, scenario.n)  # the start-up handshake (common.dataflow.Node.announce)
 
         # The world waits for every participant before tick 0, also those started elsewhere
         # (--only: a real driver or tracker brought up by hand must come up in time).
@@ -123,6 +126,8 @@ class Supervisor:
                 argv = [sys.executable, "-m", spec.module, *common, *spec.args, *extra_args.get(spec.name, [])]
                 if spec.per_robot:
                     argv += ["--robot", str(i)]
+                if heard_by.get(name):
+                    argv += ["--consumers", ",".join(heard_by[name])]
                 if spec.name == WORLD:
                     argv += ["--wait-for", ",".join(participants), "--ready-timeout", str(stack.readiness_timeout),
                              "--hold", repr(stack.hold_reached_s)]

@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
             top = float(tick_ms.values().max()) if len(tick_ms) else 0.0
             return {**ctrl.stats, "tick_ms": {"p50": pc["p50"], "p99": pc["p99"], "max": top}}
 
-        node.announce()
+        node.announce(args.consumers, args.ready_timeout)
         # know who takes part before tick 0 (short: at a fresh start they are all up already; after
         # a restart, a dead one must not hold the controller back); realtime too, briefly: a driver
         # whose token has not reached us yet would be flagged uncontrolled (no_driver) at first

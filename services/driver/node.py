@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         def counters() -> dict:
             return {**core.stats(), "state_to_cmd_ms": latency_ms.percentiles()}
 
-        node.announce()
+        node.announce(args.consumers, args.ready_timeout)
         log.info("event=start pid=%d robot=%d mode=%s", os.getpid(), i, "realtime" if realtime else "lockstep")
 
         def take_cmds(deliveries) -> None:

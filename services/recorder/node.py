@@ -141,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
         bus.install_signal_handlers()
         sub = bus.session.declare_subscriber(bus.topics.all(), callback(on_sample))
         try:
-            bus.announce()  # after the subscription: "alive" implies "listening"
+            bus.hello()  # after the subscription: a publisher matching it reaches the recording
+            bus.announce()  # "alive" implies "listening"
             log.info("event=start pid=%d file=%s segment=%d mode=%s flush_s=%g", os.getpid(), path, segment,
                      "realtime" if args.realtime else "lockstep", args.flush)
             next_flush = time.monotonic() + args.flush

@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
         def counters() -> dict:
             return {"detections_rejected": dict(core.rejected), "resets": core.resets, "dropped": core.dropped}
 
-        node.announce()
+        node.announce(args.consumers, args.ready_timeout)
         log.info("event=start pid=%d mode=%s", os.getpid(), "realtime" if args.realtime else "lockstep")
         last = -1  # newest detections tick used
         while not node.stopping:

@@ -60,7 +60,6 @@ PORTS = Ports(WORLD, inputs={
 def main(argv: list[str] | None = None) -> int:
     p = node_parser(WORLD)
     p.add_argument("--wait-for", default="", help="comma-separated services to wait for before tick 0")
-    p.add_argument("--settle", type=float, default=1.0, help="s to let the Zenoh mesh settle before tick 0")
     p.add_argument("--hold", type=float, default=1.0,
                    help="sim s the target must stay reached before the run ends (the stack's hold_reached_s)")
     args = p.parse_args(argv)
@@ -91,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
                     "wall_s": time.monotonic() - t_wall0, "late_ticks": late_ticks,
                     "tick_start_late_ms": lateness.summary() if args.realtime else None}
 
-        node.announce()
+        node.announce(args.consumers, args.ready_timeout)
         log.info("event=start pid=%d mode=%s n=%d dt=%g", os.getpid(),
                  "realtime" if args.realtime else "lockstep", n, dt)
         wanted = [s for s in args.wait_for.split(",") if s]
@@ -101,10 +100,9 @@ def main(argv: list[str] | None = None) -> int:
                     and node.wait_alive([w for w in wanted if w in node.owners("actuation")], args.ready_timeout)):
                 log.error("event=not_ready missing=%s", sorted(set(wanted) - everyone.alive))
                 return 3
-            # A token can reach us through the rendezvous before the peers' direct links and
-            # subscriptions are all up (measured: ~100 ms); a first tick sent into that gap is
-            # lost and the run is no longer reproducible. Let the mesh settle first.
-            time.sleep(args.settle)
+            # Each participant's token says every process that needs it every tick has heard it,
+            # and ours that we were heard by ours (the start-up handshake, Node.announce): tick 0
+            # reaches everyone, without a settle sleep (it was 1 s).
         t_wall0 = time.monotonic()
 
         def take(deliveries):

@@ -205,3 +205,31 @@ def test_a_stalled_run_fails_instead_of_hanging(tmp_path):
         up.close()
     assert rc == 3 and s["failed_service"] == "stalled" and not s["reached"], s
     assert re.search(r"event=stalled tick=\d+ idle_s=3\.\d", up.log())
+
+
+def test_ten_starts_never_lose_tick_0(tmp_path):
+    """The start-up handshake instead of a settle sleep: 10 starts of a 5-tick run while another
+    process keeps a core busy, each with every robot acting from tick 0, every controller tick
+    computed from complete inputs, tick 0 in the recording, and the same digests every time.
+    (Without the handshake and without the sleep, the second start of this test lost tick 0's
+    commands from the recording: measured once, 2026-12-17.)"""
+    import subprocess
+    import sys
+
+    sc = scenario_variant(tmp_path, "paper-s1", t_max=0.04)
+    digests = []
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        runs = [run_up(str(sc), out=tmp_path / f"r{k}", ns=f"t-ten-{k}") for k in range(10)]
+    finally:
+        busy.kill()
+        busy.wait()
+    for k, (rc, s, up) in enumerate(runs):
+        assert s["end_tick"] == 4 and s["stack"]["absent_robot_ticks"] == 0, (k, s["stack"])
+        assert s["controller"]["ticks"] == 5 and s["recording"]["complete"], (k, s["controller"], s["recording"])
+        for name in ("world", "controller", "driver-0", "driver-1", "driver-2", "driver-3", "tracker"):
+            log = up.log(name)
+            assert not re.search(r"event=(robots_absent|incomplete_tick|no_cmd|participants_missing)", log), (k, name)
+            assert re.search(r"event=heard_by consumers=\d+ unheard=\[\]", log), (k, name)
+        digests.append(s["stack"]["digests"])
+    assert all(d == digests[0] for d in digests), digests
