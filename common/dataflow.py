@@ -155,6 +155,40 @@ class Node:
                  len(consumers), unheard, (time.monotonic() - t0) * 1e3)
         return unheard
 
+    @property
+    def mode(self) -> str:
+        return "realtime" if self.realtime else "lockstep"
+
+    def set_clock(self, tick: int) -> None:
+        """Lockstep: the fault layer's delays count in ticks, from this one (realtime: wall time)."""
+        if not self.realtime:
+            self.bus.set_clock(tick)
+
+    def idle(self) -> None:
+        """Until stopped, taking nothing (the run is over: what still comes is not this node's)."""
+        while not self.bus.stopping:
+            self.bus.recv(timeout=0.2)
+
+    def take_until(self, deadline: float, take: Callable[[list], object],
+                   done: Callable[[], bool] = lambda: False) -> None:
+        """Realtime: hand every delivery to take until the wall deadline (monotonic s), done() or stop."""
+        while not self.bus.stopping and not done() and (left := deadline - time.monotonic()) > 0:
+            take(self.recv(timeout=left))
+        take(self.poll())
+
+    def wait_participants(self, services: str | Iterable[str], timeout: float) -> bool:
+        """Until every one of services (a,b,c) has its token, the owners of this node's TICK inputs
+        among them on their own watches too; False (logged) if one is missing after timeout s."""
+        wanted = [s for s in services.split(",") if s] if isinstance(services, str) else list(services)
+        if not wanted:
+            return True
+        everyone = self.bus.watch_alive("*")
+        mine = [w for w in wanted if any(w in self.owners(p) for p in self._needs)]
+        if everyone.wait_for(wanted, timeout) and self.wait_alive(mine, timeout):
+            return True
+        log.error("event=not_ready missing=%s", sorted(set(wanted) - everyone.alive))
+        return False
+
     # -- receiving ------------------------------------------------------------------------
     def _ports(self, deliveries) -> list[tuple[str, object]]:
         out = []

@@ -50,7 +50,7 @@ def consumers(stack: Stack, n: int) -> dict[str, list[str]]:
                 if cports is None or csp is sp:
                     continue
                 for port in cports.inputs.values():
-                    if port.topic == "all" and csp.wait:
+                    if port.topic == "all" and csp.wait and ports and ports.outputs:
                         need += [c for c, _ in names(csp, cports)]
                     elif port.role is Role.TICK and port.owner == sp.name and ports and any(
                             o.topic == port.topic for o in ports.outputs.values()):

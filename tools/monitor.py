@@ -106,6 +106,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help=argparse.SUPPRESS)
     p.add_argument("--realtime", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--deadline", type=float, help=argparse.SUPPRESS)
+    p.add_argument("--ready-timeout", type=float, help=argparse.SUPPRESS)
+    p.add_argument("--consumers", help=argparse.SUPPRESS)
 
 
 def register(subparsers) -> None:
@@ -238,6 +240,7 @@ def live(rec: rr.RecordingStream, ns: str, connect: list[str] | None, profile: s
             bus.subscribe(key, None, latest_only=True)
         for key in (T.events(), T.supervisor_events()):
             bus.subscribe(key, Event)
+        bus.hello()  # after the subscriptions: a node whose publisher matches it reaches this view
         bus.announce()
         log.info("event=start ns=%s connect=%s rate=%g", ns, connect, rate)
         next_frame = time.monotonic()

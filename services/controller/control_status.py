@@ -140,6 +140,15 @@ class ControlStatus:
                 self.changes.append((i, new))
         return self.mask.copy()
 
+    def log_changes(self, log, K: int, state_tick: Sequence[int], cmd_tick: Sequence[int]) -> None:
+        """The last update's changes, one log line each (event=controlled / event=uncontrolled)."""
+        for i, v in self.changes:
+            if v.controlled:
+                log.info("event=controlled tick=%d robot=%d", K, i)
+            else:
+                log.warning("event=uncontrolled tick=%d robot=%d why=%s state_tick=%d cmd_tick=%d", K, i, v.why,
+                            state_tick[i], cmd_tick[i])
+
     def verdict(self, i: int) -> Verdict:
         return self._verdicts[i]
 

@@ -11,6 +11,7 @@ double integrator zero acceleration is a coast).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -19,6 +20,7 @@ import numpy as np
 from common.braking import brake
 from common.config import Scenario
 from common.formation import NominalController
+from common.messages import ControllerStatus
 from common.object_model import virtual_weights
 from services.controller.backends import make_backend
 from services.controller.cbf_rows import KINDS, Obstacles, RowBuilder
@@ -203,3 +205,13 @@ class Controller:
                            tick_ms=(time.perf_counter() - t0) * 1e3, backend=self.backend_name,
                            fallback=fallback, infeasible=infeasible, U_f=U_f)
         return U, diag
+
+
+def status_message(d: Diagnostics, tick: int, t: float, tick_ms: float, mode: str,
+                   uncontrolled: list) -> ControllerStatus:
+    """controller/status of one tick from its diagnostics (a row kind without a row: no min_h key)."""
+    return ControllerStatus(
+        tick=tick, t=t, gamma=d.gamma, e_s=d.e_s, e_theta=d.e_theta, e_g=d.e_g.tolist(), e_g_norm=d.e_g_norm,
+        min_h={k: v for k, v in d.min_h.items() if math.isfinite(v)}, qp_ms=d.solve_ms, tick_ms=tick_ms,
+        slack=d.slack, fallback=d.fallback, infeasible=d.infeasible, active=[list(a) for a in d.active[:64]],
+        reached=d.reached, mode=mode, uncontrolled=uncontrolled)

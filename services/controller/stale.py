@@ -6,10 +6,12 @@ Pure: the node (services/controller/node.py) hands in what arrived and what it s
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
 from common.braking import brake
-from common.messages import Tracks
+from common.messages import State, Tracks
 from services.controller.cbf_rows import Obstacles
 
 HISTORY = 256  # ticks of sent commands kept, to predict stale states
@@ -129,3 +131,46 @@ def current_states(states, K: int, L: int, sent: CommandHistory, uncontrolled, a
                 uncertainty = np.zeros(n)
             uncertainty[i] = min(r, MAX_UNCERTAINTY)
     return P, Pdot, uncertainty
+
+
+class Inputs:
+    """What the controller holds between ticks: the newest state of each robot, the newest
+    tracks, and K, the newest tick whose state crossed Zenoh (delivered, or withheld by the
+    fault layer: so a lockstep tick never waits for a withheld message)."""
+
+    def __init__(self, start: np.ndarray):
+        self.start, self.n = start, start.shape[1]
+        self.states: dict[int, State] = {}
+        self.tracks: Tracks | None = None
+        self.K = -1
+        self._latency: deque[int] = deque(maxlen=50)  # ticks between K and the freshest state, per tick
+
+    def take(self, port: str, m) -> None:
+        """A state or tracks message (a repeated or older one changes nothing)."""
+        if port == "state":
+            if m.robot not in self.states or m.tick > self.states[m.robot].tick:
+                self.states[m.robot] = m
+        elif self.tracks is None or m.tick >= self.tracks.tick:
+            self.tracks = m
+
+    def new_tick(self, heard: list[int]) -> bool:
+        """K = the newest tick heard, if newer; True then. At a start from tick 0 every robot
+        not heard from yet is at rest at its start."""
+        newest = max(heard)
+        if newest <= self.K:
+            return False
+        if self.K < 0 and newest == 0:
+            for i in range(self.n):
+                self.states.setdefault(i, State(tick=0, t=0.0, robot=i, p=tuple(self.start[:, i]), v=(0.0, 0.0)))
+        self.K = newest
+        return True
+
+    @property
+    def every_robot(self) -> bool:
+        return len(self.states) == self.n
+
+    def command_latency(self, cap: int) -> int:
+        """L, the command latency in ticks, estimated as the state latency (a symmetric network):
+        a command computed now acts L ticks later, so the controller plans for the state at K + L."""
+        self._latency.append(self.K - max(s.tick for s in self.states.values()))
+        return min(median_ticks(self._latency), cap)

@@ -11,80 +11,30 @@ write the seq accounting and the index (finish), exit 0.
 
 from __future__ import annotations
 
-import importlib.metadata
-import json
 import os
-import socket
-import subprocess
 import time
 from collections import deque
 from pathlib import Path
 
 from common.bus import Bus
-from common.config import resolve_scenario_path
 from common.dataflow import In, Ports
-from common.env import ENV_RUN_DIR, ENV_STACK_FILE
+from common.env import ENV_RUN_DIR
 from common.node import load_or_exit, node_parser, setup_logging
 from common.stats import Histogram, StatsFile
 from common.topics import RECORDER
 from common.wake import callback
 from services.recorder.core import CHUNK_SIZE, RecorderCore, open_next_segment
+from services.recorder.meta import run_metadata
 
 SERVICE = RECORDER
 # Every message of the namespace: an observer, needed by nobody; its samples take their own path
 # (the receive time stamped on Zenoh's thread), not common.dataflow.Node's.
 PORTS = Ports(RECORDER, inputs={"all": In("all", None)})
-REPO = Path(__file__).resolve().parents[2]
-PACKAGES = ("flexform", "eclipse-zenoh", "cvxpy", "numpy", "pymunk", "mcap", "msgspec")
 BACKLOG_WARN = 50_000  # queued payloads: the recorder is falling behind
 # The loop drains the queue on a period instead of being woken per sample: a wake-up per
 # sample cost 40 % more CPU (thread switches, GIL hand-offs) for nothing (log_time is stamped
 # on arrival anyway).
 POLL_S = 0.02
-
-
-def package_versions() -> dict[str, str]:
-    out = {}
-    for name in PACKAGES:
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
-
-
-def git_commit() -> str:
-    try:
-        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=5)
-        commit = r.stdout.strip()
-        if r.returncode != 0 or not commit:
-            return "unknown"
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
-                               capture_output=True, text=True, timeout=5).stdout.strip()
-        return commit + ("+dirty" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-def _read_text(path: str | Path | None) -> str:
-    try:
-        return Path(path).read_text() if path else ""
-    except OSError:
-        return ""
-
-
-def run_metadata(args, seed: int, segment: int, path: Path) -> dict[str, str]:
-    """The "flexform" metadata record: everything needed to rerun or re-judge this run."""
-    scenario_path = resolve_scenario_path(args.scenario)
-    stack_path = os.environ.get(ENV_STACK_FILE, "")
-    return {
-        "scenario_path": str(scenario_path), "scenario_toml": _read_text(scenario_path),
-        "stack_path": stack_path, "stack_toml": _read_text(stack_path),
-        "seed": str(seed), "mode": "realtime" if args.realtime else "lockstep", "ns": args.ns,
-        "versions": json.dumps(package_versions()), "git_commit": git_commit(),
-        "segment": str(segment), "file": path.name, "host": socket.gethostname(),
-        "pid": str(os.getpid()), "started_ns": str(time.time_ns()),
-    }
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,6 +22,7 @@ import pymunk.batch as pb
 from common import messages
 from common.braking import brake
 from common.config import ConfigError, Scenario
+from common.verdict import HoldRule
 
 from .sheet import (
     SheetForces,
@@ -381,3 +382,60 @@ def sheet_message(world: World, layout: tuple[int, int, list]) -> messages.Sheet
     X, strain = world.sheet_state()
     return messages.Sheet(tick=world.tick, t=world.t, nx=nx, ny=ny, positions=X.tolist(),
                           strain_max=float(max(strain.max(), 0.0)), strains=strain.tolist(), springs=springs)
+
+
+def critical_messages(world: World) -> list[tuple[str, object]]:
+    """What the tick's critical path waits for, sent first: detections (the tracker) and each
+    robot's odometry (its driver). (port, message) in the world node's PORTS."""
+    k, t = world.tick, world.t
+    P, Pdot = world.odom()
+    out: list[tuple[str, object]] = [("detections", messages.Detections(tick=k, t=t, obstacles=[
+        messages.Detection(id=j, p=q.tolist(), r=r) for j, q, r in world.detections()]))]
+    out += [("odom", messages.Odom(tick=k, t=t, robot=i, p=P[:, i].tolist(), v=Pdot[:, i].tolist()))
+            for i in range(world.scenario.n)]
+    return out
+
+
+def observer_messages(world: World, layout: tuple[int, int, list]) -> list[tuple[str, object]]:
+    """What observers want of the tick, after the critical path: clock, ground truth, the sheet
+    every sheet.publish_every ticks, a contact event."""
+    k, t, sc = world.tick, world.t, world.scenario
+    tr = world.ground_truth()
+    out: list[tuple[str, object]] = [("clock", messages.Clock(tick=k, t=t, dt=sc.dt)),
+                                     ("truth", truth_message(world, tr))]
+    if k % sc.sheet.publish_every == 0:
+        out.append(("sheet", sheet_message(world, layout)))
+    if tr.contact:
+        out.append(("events", messages.Event(tick=k, t=t, kind="contact", detail=str(tr.counts))))
+    return out
+
+
+class Inputs:
+    """What the world takes from the bus (pure: the node hands in the deliveries and the time):
+    each robot's newest actuation, the controller's statuses through the hold rule (the
+    supervisor's rule, common.verdict.HoldRule), the supervisor's halt; and why the run is over,
+    once it is (``end_why``; the first reason wins)."""
+
+    def __init__(self, n: int, hold_s: float):
+        self.U = np.zeros((2, n))  # the newest actuation of each robot ...
+        self.tick = np.full(n, -1)  # ... its tick
+        self.at = np.zeros(n)  # ... when it came (realtime staleness)
+        self.hold, self.hold_s = HoldRule(hold_s), hold_s
+        self.end_why: str | None = None
+
+    def take(self, deliveries, now: float) -> None:
+        """(port, message) pairs in tick order: "actuation", "status" or "halt" (world PORTS)."""
+        for port, m in deliveries:
+            if port == "actuation" and m.tick >= self.tick[m.robot]:
+                self.tick[m.robot], self.U[:, m.robot], self.at[m.robot] = m.tick, m.u, now
+            elif port == "status" and self.hold.take(m.t, m.reached):
+                self.end(f"target reached at t={self.hold.t_reached:.4g} s and held {self.hold_s:g} s")
+            elif port == "halt" and m.kind == "halt":
+                self.end(f"halted by the supervisor: {m.detail}")
+
+    def end(self, why: str) -> None:
+        if self.end_why is None:
+            self.end_why = why
+
+    def over(self) -> bool:
+        return self.end_why is not None

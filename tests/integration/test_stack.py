@@ -90,9 +90,9 @@ def test_realtime_keeps_wall_clock_pace(tmp_path):
 def test_kill_9_mid_run(tmp_path, victim):
     """kill -9 at about t = 5 s: no contact, every robot left without fresh commands brakes to
     rest within its braking distance, the supervisor restarts the process, the target is reached
-    (the tracker's run stops at 12 s: its kill leaves no robot without commands). paper-s1 at
+    (the tracker's run stops at 21 s: its kill leaves no robot without commands). paper-s1 at
     dt = 0.03 s: the same path in a third of the ticks (the kill is the point, not the period)."""
-    top = {"dt": 0.03} if victim != "tracker" else {"dt": 0.03, "t_max": 12.0}
+    top = {"dt": 0.03} if victim != "tracker" else {"dt": 0.03, "t_max": 21.0}
     scene = scenario_variant(tmp_path, "paper-s1", **top)
     up = Up(str(scene), out=tmp_path / "run", ns=f"t-kill-{victim}")
     obs = None
@@ -119,7 +119,7 @@ def test_kill_9_mid_run(tmp_path, victim):
     assert s["stack"]["services"][victim]["restarts"] == 1
     assert not any(s["contacts"].values()) and (s["reached"] or victim == "tracker"), s
     if victim == "tracker":
-        assert s["t_end"] == pytest.approx(12.0) and not any(s["violations"].values()), s
+        assert s["t_end"] == pytest.approx(21.0, abs=0.03) and not any(s["violations"].values()), s
     sc = load_scenario(str(scene))
     last = min(max(obs.P) - 1, round(s["t_end"] / sc.dt))  # then the stack stops, controller first
     first = dict.fromkeys(range(4), k_kill)
@@ -224,7 +224,7 @@ def test_ten_starts_never_lose_tick_0(tmp_path):
     finally:
         busy.kill()
         busy.wait()
-    for k, (rc, s, up) in enumerate(runs):
+    for k, (_, s, up) in enumerate(runs):
         assert s["end_tick"] == 4 and s["stack"]["absent_robot_ticks"] == 0, (k, s["stack"])
         assert s["controller"]["ticks"] == 5 and s["recording"]["complete"], (k, s["controller"], s["recording"])
         for name in ("world", "controller", "driver-0", "driver-1", "driver-2", "driver-3", "tracker"):

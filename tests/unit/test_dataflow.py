@@ -84,3 +84,21 @@ def test_up_refuses_a_broken_stack_before_starting_anything(tmp_path):
         assert r.returncode == 2 and len(err) == 1, (r.returncode, r.stderr)
         assert "process 'controller'" in err[0] and "obstacles/tracks" in err[0] and str(stack) in err[0], err
     assert not (tmp_path / "run" / "logs").exists()
+
+
+def test_who_must_hear_whom_before_a_process_says_it_is_ready(default):
+    from deploy.graph import consumers
+
+    drivers = [f"driver-{i}" for i in range(3)]
+    got = consumers(default, 3)
+    assert got["world"] == ["recorder", *drivers, "tracker"]
+    assert got["driver-1"] == ["recorder", "world", "controller"]  # its own keys only
+    assert got["tracker"] == ["recorder", "controller"]
+    assert got["controller"] == ["recorder", "world", *drivers]
+    assert got["recorder"] == []  # publishes nothing
+    from common.config import ProcessSpec
+
+    with_monitor = replace(default, processes=(*default.processes, ProcessSpec(
+        name="monitor", module="tools.monitor", restart="never", wait=True)))
+    got = consumers(with_monitor, 3)
+    assert got["monitor"] == [] and got["tracker"] == ["recorder", "controller", "monitor"]
