@@ -71,11 +71,11 @@ from typing import NamedTuple
 import msgspec
 import zenoh
 
-from common.config import ConfigError
 from common.env import ENV_CONNECT, ENV_FAULTS, ENV_LISTEN, ENV_MODE, ENV_RUN_DIR, ENV_SEED
 from common.messages import FaultPolicyMsg, Message, MessageError, decode, encode, type_for_key
 from common.presence import AliveWatch
 from common.receive import MAX_TICKS_AHEAD, NodeFaults, TickGuard
+from common.toml_fields import ConfigError
 from common.topics import Kind, Topics, parse_key, validate_service
 from common.wake import Alarm, Wake, callback, no_zenoh_here
 from common.zenoh_conf import (

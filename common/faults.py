@@ -38,7 +38,7 @@ from pathlib import Path
 
 import zenoh
 
-from common.config import ConfigError, _Reader, read_toml
+from common.toml_fields import ConfigError, _Reader, read_toml
 from common.topics import relative
 
 # never faulted: the policy channel, the observers' ground truth, the run's end, the supervisor's

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import Gains
+from common.scenario import Gains
 
 # S = [(0, 1)^T, (-1, 0)^T]: rotation by +90 degrees (eq 7).
 S = np.array([[0.0, -1.0], [1.0, 0.0]])

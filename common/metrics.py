@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import Scenario
 from common.object_model import outline_weights, virtual_weights
+from common.scenario import Scenario
 
 VIOLATION_TOL = 1e-3  # a bound broken by more than 1 mm counts
 

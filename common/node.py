@@ -18,8 +18,9 @@ from pathlib import Path
 from typing import NoReturn
 
 from common import sched
-from common.config import ConfigError, Scenario, load_scenario
 from common.env import ENV_CPROFILE, ENV_RT_PRIORITY
+from common.scenario import Scenario, load_scenario
+from common.toml_fields import ConfigError
 
 EXIT_BAD_INPUT = 2
 

@@ -21,10 +21,10 @@ from pathlib import Path
 
 import msgspec
 
-from common.config import ConfigError
 from common.env import ENV_FAULTS, ENV_RUN_DIR, ENV_SEED
 from common.faults import FaultLayer, check_key, load_faults, make_policy
 from common.messages import FaultPolicyMsg, MessageError
+from common.toml_fields import ConfigError
 from common.topics import relative
 
 log = logging.getLogger("flexform.bus")

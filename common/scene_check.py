@@ -1,6 +1,6 @@
 """A scenario's start and target against its own CBF bounds, before anything runs.
 
-Pure: a `common.config.Scenario` in, sentences out (no Zenoh, no clock). The bounds
+Pure: a `common.scenario.Scenario` in, sentences out (no Zenoh, no clock). The bounds
 are the controller's: every robot pair at least `cbf.d_min_agent` and at most
 `cbf.d_max` apart, every robot at least max(`cbf.d_min_obstacle`, r + d_r/2) from an
 obstacle's centre (`RowBuilder.obstacle_D`: never less than touching).
@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import ConfigError, Scenario
 from common.formation import target_configuration
+from common.scenario import Scenario
+from common.toml_fields import ConfigError
 
 # Float noise only: a pair placed exactly on a bound (1.35 m apart, d_min_agent = 1.35) is fine.
 TOL = 1e-9

@@ -3,7 +3,7 @@
 Pure (numpy, no Zenoh, no clock). `scene(seed, k)` is scene k of campaign seed `seed`:
 drawn from its own generator, `default_rng([seed, k])`, so scene k is the same whatever
 the campaign's size, and a resumed or partial campaign sees the same scenes. The text
-parses with `common.config.parse_scenario` and passes the start checks with margin; its
+parses with `common.scenario.parse_scenario` and passes the start checks with margin; its
 target is allowed by its bounds (`common.scene_check`). docs/campaign.md documents the
 distribution; DISTRIBUTION below is that table, in code.
 """
@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import Scenario, parse_scenario
 from common.formation import rot, target_configuration
 from common.metrics import polygon_distance
+from common.scenario import Scenario, parse_scenario
 from common.scene_check import start_problems, target_problems
 
 # The distribution (docs/campaign.md has the same table, in words).

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import importlib
 
-from common.config import ConfigError, Stack
 from common.dataflow import Graph, Ports, Process, Role
+from common.toml_fields import ConfigError
+from deploy.stack import Stack
 
 
 def ports_of(module: str) -> Ports | None:

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import Scenario
 from common.metrics import RunMetrics, tick_stats
+from common.scenario import Scenario
 from common.scene_check import target_problems
 from common.topics import CONTROLLER, DRIVER, WORLD
 from common.verdict import held

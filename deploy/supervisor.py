@@ -24,7 +24,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.config import ProcessSpec, Scenario, Stack
 from common.env import (
     ENV_CONNECT,
     ENV_FAULTS,
@@ -36,11 +35,13 @@ from common.env import (
     ENV_ZENOH_PROFILE,
 )
 from common.messages import Event
+from common.scenario import Scenario
 from common.sched import CpuLatency, set_rt_priority
 from common.topics import CONTROLLER, RECORDER, SUPERVISOR, WORLD, robot_service
 from common.verdict import run_exit_code
 from deploy.graph import check_stack, consumers
 from deploy.run_summary import Books, RunRecord, read_stats
+from deploy.stack import ProcessSpec, Stack
 
 EXIT_OK, EXIT_UNSAFE, EXIT_BAD_INPUT, EXIT_SERVICE_FAILED = 0, 1, 2, 3
 STOP_GRACE_S = 5.0

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import Scenario, load_scenario
+from common.scenario import Scenario, load_scenario
 from services.controller.core import Controller
 from tools.bench import cpu_model
 from tools.sim import run_sim, true_obstacles

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import load_scenario, parse_scenario
 from common.metrics import tick_stats
+from common.scenario import load_scenario, parse_scenario
 from tools.sim import run_sim
 
 BACKENDS = ("cvxpy", "cvxpy-param", "daqp")

@@ -22,7 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-from common.config import ConfigError
+from common.toml_fields import ConfigError
 from tools.campaign_core import FORMS, record, run_task, scene_path
 
 CONNECT_TIMEOUT_S = 5  # an unreachable --scheduler fails after this

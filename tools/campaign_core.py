@@ -11,7 +11,7 @@ import tomllib
 
 import numpy as np
 
-from common.config import parse_scenario
+from common.scenario import parse_scenario
 
 FORMS = ("sound", "paper", "none")  # "none": no CBF rows (the clipped nominal, --no-cbf)
 HOLD_S = 1.0  # a run ends once its target is reached and held this long, as a stack run does

@@ -154,7 +154,7 @@ def faults_toml(drop: float, delay: int) -> str:
 
 def run_one(scenario: str, drop: float, delay: int, t_max: float | None, out: Path,
             seed: int | None) -> dict:
-    from common.config import load_scenario
+    from common.scenario import load_scenario
 
     sc = load_scenario(scenario)
     label = f"{scenario}-drop{drop:g}-delay{delay}" + (f"-t{t_max:g}" if t_max else "")
@@ -361,7 +361,7 @@ def _csv(text: str | None) -> list[str]:
 
 def realtime_plan(scenarios: list[str], seeds: list[int] | None, rows: str, quick: bool) -> list[dict]:
     """The realtime rows: dicts of scenario, seed, label, and drop/delay_ms/jitter_ms or action."""
-    from common.config import load_scenario
+    from common.scenario import load_scenario
 
     if quick:
         out = []
@@ -398,7 +398,8 @@ def rt_faults_toml(drop: float, delay_ms: float, jitter_ms: float) -> str:
 
 
 def main_realtime(args: argparse.Namespace) -> int:
-    from common.config import ConfigError, load_scenario
+    from common.scenario import load_scenario
+    from common.toml_fields import ConfigError
 
     scenarios = _csv(args.scenarios) or list(RT_SCENARIOS)
     try:
@@ -425,7 +426,7 @@ def main_realtime(args: argparse.Namespace) -> int:
 
 
 def run_one_rt(item: dict, out: Path) -> dict:
-    from common.config import load_scenario
+    from common.scenario import load_scenario
 
     sc = load_scenario(item["scenario"])
     run_dir = out / item["label"]

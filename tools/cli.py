@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from common.config import ConfigError
+from common.toml_fields import ConfigError
 from common.topics import CONTROLLER
 from common.verdict import EXIT_BAD_INPUT, run_exit_code
 
@@ -33,7 +33,7 @@ def _default_run_dir(label: str) -> Path:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from common.config import load_scenario
+    from common.scenario import load_scenario
     from tools.sim import result_table, run_sim, write_outputs
 
     sc = load_scenario(args.scenario)
@@ -59,13 +59,8 @@ def _check_scene(sc, allow_unsafe_start: bool) -> None:
 def cmd_up(args: argparse.Namespace) -> int:
     import secrets
 
-    from common.config import (
-        STACK_DIR,
-        load_scenario,
-        load_stack,
-        resolve_scenario_path,
-        resolve_stack_path,
-    )
+    from common.scenario import load_scenario, resolve_scenario_path
+    from deploy.stack import STACK_DIR, load_stack, resolve_stack_path
     from deploy.supervisor import Supervisor
 
     stack_path = resolve_stack_path(args.target)
@@ -85,7 +80,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     extra = {CONTROLLER: ["--backend", args.backend]} if args.backend else {}
     from dataclasses import replace
 
-    from common.config import ProcessSpec
+    from deploy.stack import ProcessSpec
 
     procs = list(stack.processes)
     if args.no_record:
@@ -120,8 +115,8 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_graph(args: argparse.Namespace) -> int:
-    from common.config import STACK_DIR, load_stack, resolve_stack_path
     from deploy.graph import check_stack, stack_graph
+    from deploy.stack import STACK_DIR, load_stack, resolve_stack_path
 
     path = resolve_stack_path(args.stack)
     if path is None:

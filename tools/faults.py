@@ -28,9 +28,9 @@ import sys
 import time
 from pathlib import Path
 
-from common.config import ConfigError
 from common.env import ENV_CONNECT
 from common.faults import FaultPolicy, check_key, make_policy, parse_assignments
+from common.toml_fields import ConfigError
 from common.topics import WORLD
 
 EXIT_OK, EXIT_NOT_APPLIED, EXIT_BAD_INPUT = 0, 1, 2

@@ -35,7 +35,6 @@ import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 
-from common.config import ConfigError, load_scenario, parse_scenario
 from common.dataflow import In, Ports
 from common.messages import (
     MESSAGE_TYPES,
@@ -51,6 +50,8 @@ from common.messages import (
     decode,
     type_for_key,
 )
+from common.scenario import load_scenario, parse_scenario
+from common.toml_fields import ConfigError
 
 # As a stack service: an observer of the whole namespace, needed by nobody (deploy.graph).
 PORTS = Ports("monitor", inputs={"all": In("all", None)})

@@ -19,8 +19,9 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.config import ConfigError, Scenario, load_scenario, parse_scenario
 from common.messages import ControllerStatus, Event, Message, MessageError, Sheet, Target, Truth
+from common.scenario import Scenario, load_scenario, parse_scenario
+from common.toml_fields import ConfigError
 from common.topics import SUPERVISOR
 
 EXIT_OK, EXIT_DISAGREE, EXIT_BAD_INPUT = 0, 1, 2

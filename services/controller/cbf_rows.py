@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import CBF
 from common.object_model import braking_authority, edge_weights, virtual_fractions
+from common.scenario import CBF
 
 __all__ = ["BIG", "KINDS", "Obstacles", "RowBuilder", "nearest", "virtual_fractions"]
 

@@ -18,10 +18,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.braking import brake
-from common.config import Scenario
 from common.formation import NominalController
 from common.messages import ControllerStatus
 from common.object_model import virtual_weights
+from common.scenario import Scenario
 from services.controller.backends import make_backend
 from services.controller.cbf_rows import KINDS, Obstacles, RowBuilder
 from services.controller.detour import Detour

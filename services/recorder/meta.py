@@ -11,8 +11,8 @@ import subprocess
 import time
 from pathlib import Path
 
-from common.config import resolve_scenario_path
 from common.env import ENV_STACK_FILE
+from common.scenario import resolve_scenario_path
 
 REPO = Path(__file__).resolve().parents[2]
 PACKAGES = ("flexform", "eclipse-zenoh", "cvxpy", "numpy", "pymunk", "mcap", "msgspec")

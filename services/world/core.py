@@ -21,7 +21,8 @@ import pymunk.batch as pb
 
 from common import messages
 from common.braking import brake
-from common.config import ConfigError, Scenario
+from common.scenario import Scenario
+from common.toml_fields import ConfigError
 from common.verdict import HoldRule
 
 from .sheet import (

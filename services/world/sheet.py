@@ -22,7 +22,6 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import eigsh
 
-from common.config import Sheet
 from common.object_model import (
     EDGE_TOL,
     boundary_distance,
@@ -30,6 +29,7 @@ from common.object_model import (
     mean_value_weights,
     polygon_area,
 )
+from common.scenario import Sheet
 
 
 @dataclass(frozen=True)

@@ -152,4 +152,6 @@ def test_realtime_jitter_and_drop_then_a_live_policy_change(tmp_path):
             assert 0.02 * ticks < c["dropped"] < 0.08 * ticks, (i, kind, c, ticks)  # 5 % of what crossed
             assert c["delayed"] > 0.8 * ticks, (i, kind, c, ticks)  # every delivered one waited 10-30 ms
     tracks = per_key["obstacles/tracks"]  # set at t = 10 s: ~30 % of the remaining ticks
-    assert 0.15 * (ticks - 1000) < tracks["dropped"] < 0.45 * (ticks - 1000), (tracks, ticks)
+    # set once the world's stats said t >= 10 s: it lands at tick 1000 or later (the stats file is
+    # a second old at most, the CLI takes a moment): ~30 % of what crossed after it
+    assert 0.15 * (ticks - 1500) < tracks["dropped"] < 0.45 * (ticks - 1000), (tracks, ticks)

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from common.bus import Bus
-from common.config import load_scenario
 from common.formation import target_configuration
 from common.messages import Cmd, Event, Message, encode, schema
+from common.scenario import load_scenario
 from common.topics import Topics
 from tests.unit.test_monitor_log import sheet, status, target, tracks, truth
 from tools.monitor import register

@@ -2,7 +2,7 @@ import copy
 
 import pytest
 
-from common.config import parse_scenario
+from common.scenario import parse_scenario
 
 BASE = {
     "name": "unit",

@@ -3,7 +3,7 @@ needs): `flexform bench controller` once stopped on them when that check came in
 
 import pytest
 
-from common.config import parse_scenario
+from common.scenario import parse_scenario
 from tools.bench import random_scenario
 
 

@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from common.config import load_scenario
 from common.messages import ControllerStatus, MessageError, Truth, decode, encode
+from common.scenario import load_scenario
 from deploy.run_summary import Books
 from tools.stack_report import summary_table, uncontrolled_line
 

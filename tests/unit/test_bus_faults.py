@@ -11,8 +11,8 @@ import json
 import pytest
 
 from common.bus import Bus
-from common.config import ConfigError
 from common.messages import Cmd, FaultPolicyMsg, Odom, encode
+from common.toml_fields import ConfigError
 
 H = dict(t=0.0, stamp_ns=1)
 

@@ -11,8 +11,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from common.config import load_scenario
 from common.messages import Track, Tracks
+from common.scenario import load_scenario
 from services.controller.cbf_rows import BIG, Obstacles, RowBuilder
 from services.controller.core import Controller
 from services.controller.stale import largest_eigenvalue_2x2, obstacles_from_tracks

@@ -4,10 +4,11 @@ from dataclasses import replace
 
 import pytest
 
-from common.config import STACK_DIR, ConfigError, load_stack
 from common.dataflow import Graph, In, Ports, Process, Role
 from common.messages import Cmd, State
+from common.toml_fields import ConfigError
 from deploy.graph import check_stack, ports_of, stack_graph
+from deploy.stack import STACK_DIR, load_stack
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +97,7 @@ def test_who_must_hear_whom_before_a_process_says_it_is_ready(default):
     assert got["tracker"] == ["recorder", "controller"]
     assert got["controller"] == ["recorder", "world", *drivers]
     assert got["recorder"] == []  # publishes nothing
-    from common.config import ProcessSpec
+    from deploy.stack import ProcessSpec
 
     with_monitor = replace(default, processes=(*default.processes, ProcessSpec(
         name="monitor", module="tools.monitor", restart="never", wait=True)))

@@ -74,7 +74,7 @@ def test_the_goal_keeps_the_pull_and_turns_around_an_obstacle():
 def _campaign_scene(k, detour):
     data = tomllib.loads(scene(1, k).text)
     data["planner"] = {"detour": detour}
-    from common.config import parse_scenario
+    from common.scenario import parse_scenario
 
     return parse_scenario(data, f"scene {k}", f"scene-{k}")
 

@@ -9,7 +9,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from common.config import ConfigError
 from common.faults import (
     BLOCK,
     FaultLayer,
@@ -20,6 +19,7 @@ from common.faults import (
     parse_assignments,
     parse_faults,
 )
+from common.toml_fields import ConfigError
 
 N = 20_000
 

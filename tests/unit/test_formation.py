@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 
-from common.config import Gains, load_scenario
 from common.formation import (
     H_matrix,
     NominalController,
@@ -18,6 +17,7 @@ from common.formation import (
     target_configuration,
     wrap_angle,
 )
+from common.scenario import Gains, load_scenario
 
 
 def random_shape(rng, n):

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from common.config import load_scenario
 from common.metrics import RunMetrics, polygon_distance, polygon_distances
+from common.scenario import load_scenario
 
 
 def reference(V: np.ndarray, c: tuple[float, float]) -> float:

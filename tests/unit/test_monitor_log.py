@@ -7,10 +7,10 @@ import pytest
 import rerun as rr
 import rerun.blueprint as rrb
 
-from common.config import load_scenario
 from common.formation import target_configuration
 from common.messages import ControllerStatus, Event, Sheet, State, Target, Track, Tracks, Truth
 from common.object_model import edge_weights
+from common.scenario import load_scenario
 from services.controller.cbf_rows import KINDS
 from services.world.sheet import grid_edges
 from tools import palette

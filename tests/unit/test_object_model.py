@@ -12,7 +12,6 @@ import math
 import numpy as np
 import pytest
 
-from common.config import ConfigError, Sheet
 from common.object_model import (
     boundary_distance,
     edge_weights,
@@ -23,6 +22,8 @@ from common.object_model import (
     virtual_fractions,
     virtual_weights,
 )
+from common.scenario import Sheet
+from common.toml_fields import ConfigError
 from services.world.sheet import build_sheet
 
 from .conftest import make_scenario

@@ -9,7 +9,7 @@ runs are another matter: the loop amplifies these differences (see the docs).
 import numpy as np
 import pytest
 
-from common.config import load_scenario
+from common.scenario import load_scenario
 from services.controller.cbf_rows import Obstacles
 from services.controller.core import Controller
 from tools.backend_agreement import lockstep

@@ -13,7 +13,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from common.config import load_scenario
+from common.scenario import load_scenario
 from services.controller import qp_param
 from services.controller.cbf_rows import Obstacles
 from services.controller.core import Controller

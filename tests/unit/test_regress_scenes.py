@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from common.config import load_scenario
+from common.scenario import load_scenario
 from tools.campaign_core import HOLD_S, classify
 from tools.sim import run_sim
 

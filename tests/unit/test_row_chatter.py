@@ -45,7 +45,7 @@ def input_jumps(cap: bool) -> int:
     """Ticks whose input changes by more than 1 m/s^2, in the first 10 s of `unreachable`
     (its overstretch row holds robots 0 and 2 at D_max against the nominal from t ~ 4 s)."""
     import services.controller.cbf_rows as cbf_rows
-    from common.config import load_scenario
+    from common.scenario import load_scenario
     from tools.sim import run_sim
 
     sc = load_scenario("unreachable").replace(t_max=10.0)

@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from common.config import SCENARIO_DIR, load_scenario
 from common.formation import NominalController
+from common.scenario import SCENARIO_DIR, load_scenario
 from common.scene_check import check_scene, start_problems, target_positions, target_problems
 from deploy.run_summary import Books
 from tools.cli import main

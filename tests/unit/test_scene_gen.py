@@ -8,8 +8,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from common.config import parse_scenario
 from common.metrics import polygon_distance
+from common.scenario import parse_scenario
 from common.scene_check import start_problems, target_positions, target_problems
 from common.scene_gen import DISTRIBUTION as D
 from common.scene_gen import scene, scene_data, toml_dumps

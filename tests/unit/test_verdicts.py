@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from common.config import SCENARIO_DIR, load_scenario
 from common.messages import ControllerStatus, Event, Truth
+from common.scenario import SCENARIO_DIR, load_scenario
 from common.verdict import HoldRule, held, run_exit_code
 from deploy.run_summary import Books
 from tools.cli import main

@@ -7,7 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from common.config import ConfigError, Obstacle, load_scenario
+from common.scenario import Obstacle, load_scenario
+from common.toml_fields import ConfigError
 from services.world.core import World
 from services.world.sheet import (
     SheetForces,

@@ -1,28 +1,17 @@
-"""Scenario TOML -> validated, frozen config objects.
-
-Every error names the file, the field and what was expected (ConfigError); the
-CLI turns it into a one-line message and exit code 2.
-"""
+"""Scenario TOML -> validated, frozen config objects (common.toml_fields reads the fields)."""
 
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from common.toml_fields import ConfigError, _dataclass_from, _positive, _Reader, read_toml
+
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
-
-
-class ConfigError(ValueError):
-    """A config file is unreadable or a field is missing or out of range."""
-
-    def __init__(self, source: str, fld: str, problem: str):
-        self.source, self.field, self.problem = source, fld, problem
-        super().__init__(f"{source}: {fld}: {problem}")
 
 
 @dataclass(frozen=True)
@@ -169,120 +158,9 @@ class Scenario:
         return replace(self, **changes)
 
 
-# ---------------------------------------------------------------- parsing helpers
-
-
-class _Reader:
-    """Reads typed fields out of a TOML table, naming the dotted path on error."""
-
-    def __init__(self, source: str, table: dict, prefix: str = ""):
-        self.source, self.table, self.prefix = source, table, prefix
-        self.used: set[str] = set()
-
-    def path(self, key: str) -> str:
-        return f"{self.prefix}{key}"
-
-    def fail(self, key: str, problem: str) -> ConfigError:
-        return ConfigError(self.source, self.path(key), problem)
-
-    def sub(self, key: str, required: bool = False) -> _Reader:
-        v = self.table.get(key, None)
-        self.used.add(key)
-        if v is None:
-            if required:
-                raise self.fail(key, "missing table")
-            v = {}
-        if not isinstance(v, dict):
-            raise self.fail(key, f"expected a table, got {type(v).__name__}")
-        return _Reader(self.source, v, self.path(key) + ".")
-
-    def get(self, key: str, default: Any = ..., ) -> Any:
-        self.used.add(key)
-        if key not in self.table:
-            if default is ...:
-                raise self.fail(key, "missing")
-            return default
-        return self.table[key]
-
-    def num(self, key: str, default: Any = ..., lo: float | None = None, hi: float | None = None,
-            lo_open: bool = False, integer: bool = False) -> float:
-        v = self.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            raise self.fail(key, f"expected a number, got {v!r}")
-        if integer and not float(v).is_integer():
-            raise self.fail(key, f"expected an integer, got {v!r}")
-        if not math.isfinite(v):
-            raise self.fail(key, f"expected a finite number, got {v!r}")
-        if lo is not None and (v < lo or (lo_open and v == lo)):
-            raise self.fail(key, f"expected {'>' if lo_open else '>='} {lo}, got {v!r}")
-        if hi is not None and v > hi:
-            raise self.fail(key, f"expected <= {hi}, got {v!r}")
-        return int(v) if integer else float(v)
-
-    def boolean(self, key: str, default: Any = ...) -> bool:
-        v = self.get(key, default)
-        if not isinstance(v, bool):
-            raise self.fail(key, f"expected true or false, got {v!r}")
-        return v
-
-    def choice(self, key: str, options: tuple[str, ...], default: Any = ...) -> str:
-        v = self.get(key, default)
-        if v not in options:
-            raise self.fail(key, f"expected one of {', '.join(options)}, got {v!r}")
-        return v
-
-    def points(self, key: str, default: Any = ..., width: int = 2) -> np.ndarray:
-        """A list of [x, y] (or width-long) rows -> array of shape (rows, width)."""
-        v = self.get(key, default)
-        if not isinstance(v, list) or not v:
-            raise self.fail(key, f"expected a non-empty list of [{', '.join('xyz'[:width] if width < 4 else 'txy')}] points, got {v!r}")
-        out = []
-        for k, p in enumerate(v):
-            if (not isinstance(p, list) or len(p) != width
-                    or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in p)
-                    or not all(math.isfinite(c) for c in p)):
-                raise ConfigError(self.source, f"{self.path(key)}[{k}]",
-                                  f"expected {width} finite numbers, got {p!r}")
-            out.append([float(c) for c in p])
-        return np.array(out)
-
-    def vec2(self, key: str, default: Any = ...) -> tuple[float, float]:
-        v = self.get(key, default)
-        if (not isinstance(v, list | tuple) or len(v) != 2
-                or not all(isinstance(c, int | float) and not isinstance(c, bool) and math.isfinite(c) for c in v)):
-            raise self.fail(key, f"expected [x, y] of finite numbers, got {v!r}")
-        return (float(v[0]), float(v[1]))
-
-    def check_unknown(self) -> None:
-        extra = sorted(set(self.table) - self.used)
-        if extra:
-            raise self.fail(extra[0], "unknown field")
-
-
 def _rot(theta: float) -> np.ndarray:
     c, s = math.cos(theta), math.sin(theta)
     return np.array([[c, -s], [s, c]])
-
-
-def _dataclass_from(reader: _Reader, cls: type, numeric_bounds: dict[str, dict]) -> Any:
-    kwargs = {}
-    for name, f in cls.__dataclass_fields__.items():
-        default = f.default
-        if name not in reader.table:
-            continue
-        if isinstance(default, bool):
-            kwargs[name] = reader.boolean(name)
-        elif isinstance(default, str):
-            kwargs[name] = reader.choice(name, numeric_bounds.get(name, {}).get("choices", (default,)))
-        elif isinstance(default, int | float):
-            b = numeric_bounds.get(name, {})
-            kwargs[name] = reader.num(name, integer=isinstance(default, int), **b)
-        else:
-            kwargs[name] = reader.get(name)
-    return cls(**kwargs)
-
-
-# ---------------------------------------------------------------- the scenario
 
 
 def resolve_scenario_path(name_or_path: str | Path) -> Path:
@@ -291,21 +169,6 @@ def resolve_scenario_path(name_or_path: str | Path) -> Path:
     if p.suffix == ".toml" or p.exists() or "/" in str(name_or_path):
         return p
     return SCENARIO_DIR / f"{name_or_path}.toml"
-
-
-def read_toml(path: str | Path, what: str) -> dict:
-    """A TOML file as a dict; ConfigError naming the file for missing, unreadable or bad TOML."""
-    src = str(path)
-    try:
-        text = Path(path).read_text()
-    except FileNotFoundError:
-        raise ConfigError(src, "(file)", f"no such {what} file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(src, "(file)", f"unreadable: {e}") from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(src, "(file)", f"not valid TOML: {e}") from None
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -476,12 +339,6 @@ def _check_footprint(source: str, start: np.ndarray, sheet: Sheet) -> None:
             f"hold the sheet where they start, inside the outline or on it"))
 
 
-def _positive(r: _Reader, key: str, x: Any, k: int) -> float:
-    if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) or x <= 0:
-        raise ConfigError(r.source, f"{r.path(key)}[{k}]", f"expected a positive number, got {x!r}")
-    return float(x)
-
-
 def _sheet(source: str, sh: _Reader) -> Sheet:
     kwargs: dict[str, Any] = {}
     if "grid" in sh.table:
@@ -517,113 +374,3 @@ def _sheet(source: str, sh: _Reader) -> Sheet:
     sh.check_unknown()
     return Sheet(**kwargs)
 
-
-# ---------------------------------------------------------------- the stack
-
-STACK_DIR = Path(__file__).resolve().parent.parent / "deploy" / "stacks"
-RESTART_POLICIES = ("never", "on-failure", "always")
-
-
-@dataclass(frozen=True)
-class ProcessSpec:
-    """One service of a stack; count = "robots" starts one per robot (name-<i>, --robot i)."""
-
-    name: str
-    module: str
-    args: tuple[str, ...] = ()
-    per_robot: bool = False
-    restart: str = "on-failure"
-    max_restarts: int = 3
-    backoff_s: float = 0.5  # first restart delay, doubling per restart
-    backoff_cap_s: float = 8.0
-    required: bool = False  # the run cannot go on without it (the world: it is the clock)
-    wait: bool = True  # the world waits for its token before tick 0 (false: an observer, e.g. a monitor)
-    rt_priority: int = 0  # 1..99: run under SCHED_RR at this priority (where the OS allows); 0: normal
-
-
-@dataclass(frozen=True)
-class Stack:
-    name: str
-    source: str
-    scenario: str  # name or path, resolved by load_scenario
-    processes: tuple[ProcessSpec, ...]
-    zenoh_profile: str = "local"
-    readiness_timeout: float = 60.0
-    hold_reached_s: float = 1.0  # a run ends once the target is reached and held this long (sim time)
-    stall_timeout_s: float = 60.0  # wall s without a new tick before a started run counts as failed
-    cpu_latency_us: int | None = None  # a PM QoS request held during the run (common.sched.CpuLatency)
-
-
-def resolve_stack_path(name_or_path: str | Path) -> Path | None:
-    """A stack file for this argument, or None if it names a scenario instead."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" and p.is_file():
-        try:
-            return p if "process" in tomllib.loads(p.read_text()) else None
-        except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError):
-            return None
-    cand = STACK_DIR / f"{name_or_path}.toml"
-    return cand if cand.is_file() else None
-
-
-def load_stack(path: str | Path, scenario: str | None = None) -> Stack:
-    return parse_stack(read_toml(path, "stack"), str(path), scenario)
-
-
-def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
-    r = _Reader(source, data)
-    name = r.get("name", Path(source).stem)
-    sc = scenario if scenario is not None else r.get("scenario")
-    if scenario is not None:
-        r.get("scenario", None)
-    if not isinstance(sc, str) or not sc:
-        raise r.fail("scenario", f"expected a scenario name or path, got {sc!r}")
-    profile = r.get("zenoh_profile", "local")
-    if not isinstance(profile, str) or not profile:
-        raise r.fail("zenoh_profile", f"expected a profile name in deploy/zenoh/, got {profile!r}")
-    ready = r.num("readiness_timeout", 60.0, lo=0.0, lo_open=True)
-    hold = r.num("hold_reached_s", 1.0, lo=0.0)
-    stall = r.num("stall_timeout_s", 60.0, lo=0.0, lo_open=True)
-    cpu_latency = r.get("cpu_latency_us", None)
-    if cpu_latency is not None and (isinstance(cpu_latency, bool) or not isinstance(cpu_latency, int)
-                                    or not 0 <= cpu_latency <= 2_000_000_000):
-        raise r.fail("cpu_latency_us", f"expected an integer number of microseconds >= 0, got {cpu_latency!r}")
-    procs = r.get("process")
-    if not isinstance(procs, list) or not procs:
-        raise r.fail("process", "expected at least one [[process]] table")
-    specs = []
-    seen = set()
-    for k, pt in enumerate(procs):
-        if not isinstance(pt, dict):
-            raise ConfigError(source, f"process[{k}]", "expected a table")
-        pr = _Reader(source, pt, f"process[{k}].")
-        pname = pr.get("name")
-        if not isinstance(pname, str) or not pname or any(c in pname for c in "/*$#? "):
-            raise pr.fail("name", f"expected a service name without / * $ # ? or spaces, got {pname!r}")
-        if pname in seen:
-            raise pr.fail("name", f"duplicate service name {pname!r}")
-        seen.add(pname)
-        module = pr.get("module")
-        if not isinstance(module, str) or not module.replace(".", "").replace("_", "").isalnum():
-            raise pr.fail("module", f"expected a Python module path like services.world, got {module!r}")
-        args = pr.get("args", [])
-        if not isinstance(args, list) or not all(isinstance(a, str) for a in args):
-            raise pr.fail("args", f"expected a list of strings, got {args!r}")
-        count = pr.get("count", 1)
-        if count not in (1, "robots"):
-            raise pr.fail("count", f"expected 1 or \"robots\", got {count!r}")
-        specs.append(ProcessSpec(
-            name=pname, module=module, args=tuple(args), per_robot=count == "robots",
-            restart=pr.choice("restart", RESTART_POLICIES, "on-failure"),
-            max_restarts=pr.num("max_restarts", 3, lo=0, integer=True),
-            backoff_s=pr.num("backoff_s", 0.5, lo=0.0),
-            backoff_cap_s=pr.num("backoff_cap_s", 8.0, lo=0.0),
-            required=pr.boolean("required", False), wait=pr.boolean("wait", True),
-            rt_priority=int(pr.num("rt_priority", 0, lo=0, hi=99, integer=True))))
-        pr.check_unknown()
-    r.check_unknown()
-    if not any(sp.name == "world" for sp in specs):
-        raise r.fail("process", "expected a [[process]] named \"world\" (the plant and the clock)")
-    return Stack(name=name, source=source, scenario=sc, processes=tuple(specs), zenoh_profile=profile,
-                 readiness_timeout=ready, hold_reached_s=hold, stall_timeout_s=stall,
-                 cpu_latency_us=cpu_latency)
