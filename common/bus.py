@@ -311,7 +311,7 @@ class Subscription:
 
     def recv(self, timeout: float | None = None) -> list[Delivery]:
         """Wait up to timeout s (None = until stopping) for at least one delivery."""
-        return self._bus._wait(self.poll, timeout, presence=False)
+        return self._bus._wait(self.poll, timeout, presence=False, sub=self)
 
     def next_release(self) -> float | None:
         """deliver_at of the first withheld message, if any."""
@@ -351,8 +351,9 @@ class Bus:
         self._count_lock = threading.Lock()
         self._last_reject_log: dict[str, float] = {}
         self._subs: list[Subscription] = []
-        self._waker: Subscription | None = None  # the subscription the loop sleeps in, if any
+        self._waker: Subscription | None = None  # the subscription recv() sleeps in, if any
         self._kick_key: str | None = None
+        self._kick_keys: list[str] = []  # one per waker: a kick wakes whichever channel the loop is in
         self._alarm: Alarm | None = None
         self._watches: list[AliveWatch] = []
         self._pubs: list[Publisher] = []
@@ -398,17 +399,18 @@ class Bus:
         latest_only keeps only the newest undelivered message per key (latest-value topics);
         otherwise up to ``capacity`` wait per subscription and the oldest overflow is counted.
 
-        wake: the loop sleeps in this subscription's Zenoh channel (at most one per bus; the
-        input the loop waits for most). Its samples reach the loop without the hand-off
-        through a callback thread that every other subscription's samples take (measured:
-        Zenoh ping-pong round trip 54 -> 38 us, and less CPU per message). Samples of the
-        other subscriptions, stop requests, presence changes and timeouts wake it with a
-        local DELETE on this key. Its key expression may hold whole-chunk wildcards only.
+        wake: the loop sleeps in this subscription's Zenoh channel: the first waker is where
+        ``recv`` sleeps (the input the loop waits for most), a later one where its own
+        ``Subscription.recv`` does (a lockstep driver waits for odometry, then for its command,
+        each in its own channel). A waker's samples reach the loop without the hand-off through
+        a callback thread that every other subscription's samples take (measured: Zenoh
+        ping-pong round trip 54 -> 38 us, and less CPU per message). Samples of the callback
+        subscriptions, stop requests, presence changes and timeouts wake it with a local DELETE
+        on each waker's key; a waker's samples wake only a loop asleep in its own channel (the
+        other channel's loop takes them at its next poll). Whole-chunk wildcards only.
         """
         key_expr = self._own(key_expr)
         if wake:
-            if self._waker is not None:
-                raise ValueError(f"{self.service}: {self._waker.key_expr} is already this bus's waker")
             chunks = key_expr.split("/")
             if any(("*" in c or "$" in c) and c not in ("*", "**") for c in chunks):
                 raise ValueError(f"waker key expression {key_expr!r} may only hold whole-chunk wildcards")
@@ -416,8 +418,10 @@ class Bus:
         sub = Subscription(self, key_expr, msg_type, latest_only, n_robots, capacity, wake)
         self._subs.append(sub)
         if wake:
-            self._waker, self._kick_key = sub, kick
-            self._alarm = Alarm(self._raise, self._kick)
+            self._kick_keys.append(kick)
+            if self._waker is None:
+                self._waker, self._kick_key = sub, kick
+                self._alarm = Alarm(self._raise, self._kick)
         return sub
 
     def watch_alive(self, pattern: str = "*") -> AliveWatch:
@@ -531,7 +535,7 @@ class Bus:
         return self._wait(self.poll, timeout)
 
     def _wait(self, poll: Callable[[], list], timeout: float | None, *, announce: bool = True,
-              stoppable: bool = True, presence: bool = True) -> list:
+              stoppable: bool = True, presence: bool = True, sub: Subscription | None = None) -> list:
         if announce:
             self.announce()
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -554,10 +558,11 @@ class Bus:
                 if due:
                     until = max(0.0, min(due) - time.monotonic())
                     wait = until if wait is None else min(wait, until)
-            self._sleep(wait)
+            self._sleep(wait, sub)
 
-    def _sleep(self, wait: float | None) -> None:
-        """Until the wake flag is raised (or, with a waker, a sample of it comes) or wait s."""
+    def _sleep(self, wait: float | None, sub: Subscription | None = None) -> None:
+        """Until the wake flag is raised (or, with a waker, a sample of it comes) or wait s; in
+        sub's channel if sub is a waker, else in the first waker's."""
         if self._waker is None:
             self._wake.wait(wait)
             return
@@ -566,7 +571,7 @@ class Bus:
         if wait is not None:
             self._alarm.arm(time.monotonic() + wait)
         try:
-            self._waker._block()
+            (sub if sub is not None and sub._chan is not None else self._waker)._block()
         finally:
             self._alarm.disarm()
 
@@ -588,12 +593,13 @@ class Bus:
             self._alarm.kick()
 
     def _kick(self) -> None:
-        """A local DELETE on the waker's key: the loop sleeping in its channel wakes up."""
+        """A local DELETE on each waker's key: the loop asleep in one of their channels wakes up."""
         if self._session_closed:
             return
         try:
             no_zenoh_here("delete")
-            self.session.delete(self._kick_key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+            for key in self._kick_keys:
+                self.session.delete(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
         except Exception as e:  # closing: the loop is not sleeping in the channel any more
             log.debug("service=%s event=kick_failed error=%s", self.service, e)
 

@@ -22,7 +22,9 @@ from common.topics import CONTROLLER, DRIVER, WORLD
 from services.driver.core import DriverCore
 
 PORTS = Ports(DRIVER, per_robot=True, inputs={
-    "odom": In("odom", Odom, Role.TICK, owner=WORLD, own=True),
+    # lockstep: both are wakers, the loop sleeps in the channel of the one it waits for (odometry,
+    # then its command); realtime: a command must wake a loop waiting for odometry, so only cmd is
+    "odom": In("odom", Odom, Role.TICK, owner=WORLD, own=True, wake="lockstep"),
     "cmd": In("cmd", Cmd, Role.TICK, owner=CONTROLLER, own=True, wake=True),
 }, outputs={
     "state": Out("state", State, own=True),

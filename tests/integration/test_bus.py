@@ -386,11 +386,30 @@ def test_waker_gets_its_samples_in_order_and_every_other_wake_source_reaches_it(
     assert seen_remotely == [pub_cmd.key] * 50 + [pub_state.key]  # tx's own puts, no kick
 
 
-def test_one_waker_per_bus_with_whole_chunk_wildcards_only(pair):
-    rx, _ = pair
+def test_wakers_take_whole_chunk_wildcards_only_and_each_wakes_its_own_wait(pair):
+    """Two wakers (a lockstep driver's odometry and commands): recv() sleeps in the first one's
+    channel, the second's Subscription.recv in its own; a stop wakes either."""
+    rx, tx = pair
     with pytest.raises(ValueError, match="whole-chunk wildcards"):
         rx.subscribe(rx.topics.prefix + "/robot/dri$*/cmd", Cmd, wake=True)
-    rx.subscribe(rx.topics.cmd(), Cmd, wake=True)
-    with pytest.raises(ValueError, match="already this bus's waker"):
-        rx.subscribe(rx.topics.state(), State, wake=True)
-    rx.subscribe(rx.topics.state(), State)  # a callback subscription is still fine
+    first = rx.subscribe(rx.topics.cmd(), Cmd, wake=True)
+    second = rx.subscribe(rx.topics.state(), State, wake=True)
+    rx.subscribe(rx.topics.odom(), None)  # a callback subscription beside them is still fine
+    rx.announce()
+    assert tx.watch_alive().wait_for({"rx"}, WAIT)
+    pc, ps = tx.publisher(tx.topics.cmd(0), Cmd), tx.publisher(tx.topics.state(0), State)
+    assert pc.wait_matched(WAIT) and ps.wait_matched(WAIT)
+    ps.put(State(tick=0, t=0.0, robot=0, p=(0.0, 0.0), v=(0.0, 0.0)))
+    got = second.recv(timeout=WAIT)  # asleep in the second's channel: its sample wakes it
+    assert [d.msg.tick for d in got] == [0]
+    pc.put(cmd(0, 0))
+    got, deadline = [], time.monotonic() + WAIT
+    while not got and time.monotonic() < deadline:  # recv returns early (empty) on a presence change
+        got = rx.recv(timeout=WAIT)  # asleep in the first's channel
+    assert [d.key for d in got] == [pc.key]
+    assert first is rx._waker
+    t = threading.Timer(0.2, rx.request_stop)
+    t.start()
+    t0 = time.monotonic()
+    assert second.recv(timeout=30) == [] and time.monotonic() - t0 < 10  # a stop wakes it too
+    t.join()
