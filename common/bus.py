@@ -354,6 +354,7 @@ class Bus:
         self._waker: Subscription | None = None  # the subscription recv() sleeps in, if any
         self._kick_key: str | None = None
         self._kick_keys: list[str] = []  # one per waker: a kick wakes whichever channel the loop is in
+        self._asleep = False  # the loop is blocked in a waker's channel (or about to be)
         self._alarm: Alarm | None = None
         self._watches: list[AliveWatch] = []
         self._pubs: list[Publisher] = []
@@ -566,14 +567,19 @@ class Bus:
         if self._waker is None:
             self._wake.wait(wait)
             return
-        if self._wake.is_set() or (wait is not None and wait <= 0):  # raised since the poll
-            return
-        if wait is not None:
-            self._alarm.arm(time.monotonic() + wait)
+        # "asleep" before the last look at the flag: a raise after that look sees it and kicks
+        self._asleep = True
         try:
-            (sub if sub is not None and sub._chan is not None else self._waker)._block()
+            if self._wake.is_set() or (wait is not None and wait <= 0):  # raised since the poll
+                return
+            if wait is not None:
+                self._alarm.arm(time.monotonic() + wait)
+            try:
+                (sub if sub is not None and sub._chan is not None else self._waker)._block()
+            finally:
+                self._alarm.disarm()
         finally:
-            self._alarm.disarm()
+            self._asleep = False
 
     def _raise(self) -> None:
         """Wake the node loop (any thread but a Zenoh callback's, or a signal handler): raise the
@@ -587,9 +593,10 @@ class Bus:
         self._raise_from_callback()
 
     def _raise_from_callback(self) -> None:
-        """_raise for a Zenoh callback: the kick (a Zenoh call) is the alarm thread's to make.
-        One more thread hop, only when the loop sleeps in the waker's channel."""
-        if self._wake.set() and self._alarm is not None:
+        """_raise for a Zenoh callback: the kick (a Zenoh call) is the alarm thread's to make, and
+        only when the loop is asleep in a channel (a loop still running sees the flag itself:
+        no kick, and no stale kick in the channel to wake it for nothing later)."""
+        if self._wake.set() and self._asleep and self._alarm is not None:
             self._alarm.kick()
 
     def _kick(self) -> None:
