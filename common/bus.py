@@ -526,14 +526,17 @@ class Bus:
             out.sort(key=_tick_of)  # stable: arrival order within a tick
         return out
 
-    def recv(self, timeout: float | None = None) -> list[Delivery]:
+    def recv(self, timeout: float | None = None, sleep_in: Subscription | None = None) -> list[Delivery]:
         """Deliveries from every subscription; waits up to timeout s for at least one.
 
         Returns early, possibly empty, when stopping, when a watched liveliness token came
         or went (so a lockstep loop re-checks who it is waiting for), or, in lockstep, when a
-        message arrived but the fault layer withheld it (last_tick changed).
+        message arrived but the fault layer withheld it (last_tick changed). sleep_in: the
+        waker whose channel the loop sleeps in (default the first): the one whose sample it
+        waits for, so that sample wakes it directly (the other wakers' samples wait in their
+        channels until the next poll).
         """
-        return self._wait(self.poll, timeout)
+        return self._wait(self.poll, timeout, sub=sleep_in)
 
     def _wait(self, poll: Callable[[], list], timeout: float | None, *, announce: bool = True,
               stoppable: bool = True, presence: bool = True, sub: Subscription | None = None) -> list:

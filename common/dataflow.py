@@ -199,10 +199,24 @@ class Node:
             out.append((port, msg))
         return out
 
-    def recv(self, timeout: float | None = None, via: str | None = None) -> list[tuple[str, object]]:
+    def recv(self, timeout: float | None = None, via: str | None = None,
+             sleep_in: str | None = None) -> list[tuple[str, object]]:
         """(port, message) of what is deliverable, waiting up to timeout s (``Bus.recv``); via:
-        only that input's (the others wait in their inboxes)."""
-        return self._ports((self.sub[via] if via else self.bus).recv(timeout=timeout))
+        only that input's (the others wait in their inboxes); sleep_in: the waker input whose
+        channel the loop sleeps in (the one it waits for; default the first waker)."""
+        if via:
+            return self._ports(self.sub[via].recv(timeout=timeout))
+        return self._ports(self.bus.recv(timeout=timeout, sleep_in=self.sub[sleep_in] if sleep_in else None))
+
+    def waiting_for(self, tick: int, *ports: str) -> str | None:
+        """The first of ports with an alive owner whose message of tick has not crossed: the
+        input a lockstep loop sleeps on (``recv(sleep_in=...)``), so its sample wakes the loop
+        with no hand-off between threads. No ports: every TICK input, in declared order."""
+        last, live = self.bus.last_tick, self.alive()
+        for p in ports or self._needs:
+            if any(owner in live and last.get(key, -1) < tick for key, owner in self._needs[p]):
+                return p
+        return None
 
     def poll(self, via: str | None = None) -> list[tuple[str, object]]:
         return self._ports((self.sub[via] if via else self.bus).poll())
@@ -277,7 +291,8 @@ class Node:
             if next_call is not None and now > next_call:
                 every[1]()
                 next_call = now + every[0]
-            take(self.recv(timeout=min(0.05, max(deadline - now, 0.0)), via=via))
+            take(self.recv(timeout=min(0.05, max(deadline - now, 0.0)), via=via,
+                           sleep_in=None if via else self.waiting_for(tick, *ports)))
 
 
 # -- the graph --------------------------------------------------------------------------------

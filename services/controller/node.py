@@ -24,7 +24,7 @@ from common.topics import CONTROLLER, DRIVER, TRACKER
 
 PORTS = Ports(CONTROLLER, inputs={
     "state": In("state", State, Role.TICK, owner=DRIVER, wake=True),
-    "tracks": In("tracks", Tracks, Role.TICK, owner=TRACKER),
+    "tracks": In("tracks", Tracks, Role.TICK, owner=TRACKER, wake="lockstep"),  # lockstep: sleep in the one awaited
     "target": In("target", Target),
 }, outputs={
     "cmd": Out("cmd", Cmd),
@@ -75,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
         done_tick, first_seen = -1, 0.0
         state_keys = [bus.topics.state(i) for i in range(n)]
         while not node.stopping:
-            for port, m in node.recv(timeout=0.05 if inputs.K <= done_tick else min(wait_s, 0.01)):
+            for port, m in node.recv(timeout=0.05 if inputs.K <= done_tick else min(wait_s, 0.01),
+                                     sleep_in=None if args.realtime else node.waiting_for(done_tick + 1)):
                 if port == "target":
                     ctrl.set_target(np.array(m.P_d, float).T, m.s_d, m.theta_d)
                     log.info("event=target tick=%d s_d=%g theta_d=%g", m.tick, m.s_d, m.theta_d)
@@ -115,6 +116,5 @@ def main(argv: list[str] | None = None) -> int:
             done_tick = K
             node.stats(counters)
         node.stats(counters, force=True)
-        log.info("event=stop ticks=%d infeasible=%d fallbacks=%d", ctrl.stats["ticks"],
-                 ctrl.stats["infeasible"], ctrl.stats["fallbacks"])
+        log.info("event=stop ticks=%d infeasible=%d fallbacks=%d", *(ctrl.stats[k] for k in ("ticks", "infeasible", "fallbacks")))
     return 0

@@ -37,7 +37,7 @@ PORTS = Ports(WORLD, inputs={
     # the loop's waker in lockstep only: realtime is paced by the wall clock, and a waker's timeouts
     # are less punctual (tick start jitter p99 0.63-1.82 vs 0.67-0.77 ms, docs/architecture.md)
     "actuation": In("actuation", Actuation, Role.TICK, owner=DRIVER, wake="lockstep"),
-    "status": In("status", ControllerStatus, Role.TICK, owner=CONTROLLER),  # the hold rule ends the run
+    "status": In("status", ControllerStatus, Role.TICK, owner=CONTROLLER, wake="lockstep"),  # the hold rule ends the run
     "halt": In("supervisor_events", Event),  # ... or the supervisor's halt
 }, outputs={
     "detections": Out("detections", Detections), "odom": Out("odom", Odom), "clock": Out("clock", Clock),
