@@ -53,6 +53,10 @@ class CBF:
     restore_rate: float = 1.0
     restore_speed: float = 0.2
     accel_error: float = 0.0
+    # sound form: a moving obstacle is kept clear of as the capsule it sweeps in this long [s]
+    # (cbf_rows.RowBuilder.relative), so a robot that stops answering and brakes where it is
+    # (its driver killed or frozen, the controller gone) is not in its path for that long
+    outage_horizon: float = 2.5
     slack_weight: float = 1e3  # weight of the CBF slack in the relaxed QP
     max_obstacles: int = 0  # rows reserved for obstacles (0 = as many as the scenario has)
 
@@ -247,6 +251,7 @@ def parse_scenario(data: dict, source: str = "<scenario>", default_name: str = "
         "restore_rate": {"lo": 0.0, "lo_open": True},
         "restore_speed": {"lo": 0.0, "lo_open": True},
         "accel_error": {"lo": 0.0},
+        "outage_horizon": {"lo": 0.0},
         "slack_weight": {"lo": 0.0, "lo_open": True},
         "max_obstacles": {"lo": 0},
     })

@@ -68,7 +68,12 @@ def _wait_for_listeners(bus, pubs: dict, args: argparse.Namespace) -> bool:
             sys.stderr.write(f"flexform replay: {sorted(set(wanted) - watch.alive)} not up within "
                              f"{args.wait_timeout:g} s\n")
             return False
-        time.sleep(0.2)  # their subscriptions travel with their tokens; a margin for the route
+        # a token can come before the subscriptions declared ahead of it have reached us
+        # (a margin of 0.2 s here lost tick 0 under load): wait until each has heard us
+        unheard = bus.wait_heard_by(wanted, args.wait_timeout)
+        if unheard:
+            sys.stderr.write(f"flexform replay: {unheard} up but not listening within {args.wait_timeout:g} s\n")
+            return False
     elif not args.no_wait:
         print("replay: waiting for a subscriber on the recorded keys", flush=True)
         deadline = time.monotonic() + args.wait_timeout

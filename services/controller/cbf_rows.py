@@ -35,6 +35,9 @@ from common.scenario import CBF
 __all__ = ["BIG", "KINDS", "Obstacles", "RowBuilder", "nearest", "virtual_fractions"]
 
 BIG = 1e6  # right-hand side of an unused row
+# Below this speed an obstacle sweeps no capsule (RowBuilder._sweep): a static one seen through
+# the tracker's noise; the capsule grows from nothing above it, so no row jumps.
+SWEEP_MIN_SPEED = 0.1  # m/s
 KINDS = ("agent_agent", "agent_obstacle", "virtual_obstacle", "overstretch", "speed")
 
 
@@ -158,6 +161,9 @@ class RowBuilder:
         self._w_err = cbf.accel_error * np.abs(Mx).sum(axis=1)
         # the opening side's velocity gain a/sqrt(2a gap), at most 1/dt - eps (see _sound_rows)
         self._gain_cap = None if dt is None else np.maximum(1.0 / dt - self.eps, 0.0)
+        # moving obstacles as the capsules they sweep in cbf.outage_horizon s (sound form: _sweep)
+        self._horizon = cbf.outage_horizon if self.sound else 0.0
+        self._side: np.ndarray | None = None
 
     def obstacle_D(self, obstacles: Obstacles) -> np.ndarray:
         """Minimum centre distance per obstacle: the scenario's D_min, never
@@ -182,7 +188,64 @@ class RowBuilder:
             Z[:, n + m:], Dobs[m:] = 0.0, 0.0
         D = self.D_pair + self.O @ Dobs  # D_pair is 0 on obstacle rows
         unused = None if m == self.m else self._unused[m]
-        return Z @ self._W, D, unused
+        XX = Z @ self._W
+        self._side = self._sweep(XX, obstacles.v, m, D) if self._horizon > 0 and m else None
+        return XX, D, unused
+
+    def planning_discs(self, obstacles: Obstacles) -> tuple[np.ndarray, np.ndarray]:
+        """(centres (2 x K), bounds (K)) for the detour (detour.py): every obstacle, and one that
+        sweeps a capsule (moving faster than SWEEP_MIN_SPEED) also where it will be in H/2 and
+        H s. Planned around where obstacles are only, a formation in front of a moving one
+        backed away along its path for the whole run instead of stepping aside (campaign seed
+        1, scenes 6, 114, 134, 154, 189, 221, 232, 373: not reached; planned so, reached)."""
+        D = self.obstacle_D(obstacles)
+        if self._horizon <= 0 or obstacles.m == 0:
+            return obstacles.p, D
+        moving = np.flatnonzero(np.hypot(obstacles.v[0], obstacles.v[1]) > SWEEP_MIN_SPEED)
+        if moving.size == 0:
+            return obstacles.p, D
+        p, v = obstacles.p[:, moving], obstacles.v[:, moving]
+        ahead = [p + v * (f * self._horizon) for f in (0.5, 1.0)]
+        return np.hstack([obstacles.p, *ahead]), np.concatenate([D, D[moving], D[moving]])
+
+    def _sweep(self, XX: np.ndarray, v: np.ndarray, m: int, D: np.ndarray) -> np.ndarray | None:
+        """Moving obstacles as the capsules they sweep (sound form), in place on XX's obstacle
+        rows; returns the rows whose nearest capsule point is on its side (None: no capsule).
+
+        Obstacle o is the segment from its centre to centre + S_o, S_o = v_o/|v_o| H max(|v_o|
+        - SWEEP_MIN_SPEED, 0), moving at v_o: a row's relative position is its body minus the
+        nearest point of that segment (the row's velocity stays body minus v_o: the capsule
+        translates). Why: a robot that stops answering brakes where it is (common.braking),
+        and the obstacle comes on. Inside a capsule it would be hit within H s; outside, with
+        the braking row against the capsule's nearest point, its own stop keeps it clear: at
+        the capsule's front and sides the obstacle closes no faster than that point does; at
+        its back the obstacle moves away. Static obstacles (and a tracker's few mm/s of noise
+        on one) have no capsule: the same rows, the same bits.
+
+        A body already inside a capsule (within D of it: it was frozen while the capsule came
+        on, or the obstacle turned) keeps the row against the obstacle itself:
+        restoring against the capsule would let the obstacle close in from behind while the
+        body crawls out sideways at restore_speed (measured: 51 mm past D_min). Switching
+        there only loosens the row (the centre is a point of the capsule); in the margin band
+        the capsule's restoring row still pushes the body out, so a controlled body that grazes
+        the band does not lose its capsule.
+        """
+        speed = np.hypot(v[0, :m], v[1, :m])
+        length = self._horizon * np.maximum(speed - SWEEP_MIN_SPEED, 0.0)
+        if not np.any(length > 0):
+            return None
+        S = np.zeros((2, self.m))
+        S[:, :m] = v[:, :m] * (length / np.maximum(speed, 1e-12))
+        Srow = S @ self.OT  # (2, R): each obstacle row's segment, 0 elsewhere
+        s2 = Srow[0] * Srow[0] + Srow[1] * Srow[1]
+        moving = s2 > 0
+        t = np.zeros(self.R)
+        t[moving] = np.clip((XX[0, moving] * Srow[0, moving] + XX[1, moving] * Srow[1, moving]) / s2[moving], 0.0, 1.0)
+        Xc = XX[:2] - t * Srow
+        inside = np.hypot(Xc[0], Xc[1]) < D  # past the bound, not in the margin band: no chatter
+        t[inside] = 0.0
+        XX[:2] -= t * Srow
+        return moving & (t > 0.0) & (t < 1.0)
 
     def build(self, P: np.ndarray, Pdot: np.ndarray, obstacles: Obstacles,
               pinned: np.ndarray | None = None, uncertainty: np.ndarray | None = None):
@@ -227,6 +290,8 @@ class RowBuilder:
             c, b, h = self._paper_rows(d, nxy, v_r, D, a_paper)
         else:
             v_t2 = np.maximum(sq[2] + sq[3] - v_r * v_r, 0.0)
+            if self._side is not None:  # beside a capsule the distance is to a line: no curvature
+                v_t2[self._side] = 0.0
             c, b, h = self._sound_rows(d, nxy, v_r, v_t2, D,
                                        None if a_paper is None else a_paper * self.cbf.brake_fraction)
         if self.sound:

@@ -129,7 +129,7 @@ class Controller:
         if self.detour is not None and obstacles is not None and obstacles.m and np.isfinite(P).all():
             # the centroid term -k1g (g - g_w) in place of -k1g (g - g_d) (detour.py)
             g_d = self.nominal.g_d
-            g_w = self.detour.goal(t, P, g_d, obstacles.p, self.rows.obstacle_D(obstacles))
+            g_w = self.detour.goal(t, P, g_d, *self.rows.planning_discs(obstacles))
             U_f = U_f + (self.nominal.gains.k1g * (g_w - g_d))[:, None]
         U, diag = self.filter(P, Pdot, U_f, obstacles, uncontrolled, uncertainty)
         diag.gamma, diag.e_s, diag.e_theta, diag.e_g = err.gamma, err.e_s, err.e_theta, err.e_g

@@ -13,7 +13,7 @@ import pytest
 
 from common.messages import Track, Tracks
 from common.scenario import load_scenario
-from services.controller.cbf_rows import BIG, Obstacles, RowBuilder
+from services.controller.cbf_rows import BIG, SWEEP_MIN_SPEED, Obstacles, RowBuilder
 from services.controller.core import Controller
 from services.controller.stale import largest_eigenvalue_2x2, obstacles_from_tracks
 
@@ -117,6 +117,16 @@ def reference_rows(rb: RowBuilder, P, Pdot, ob: Obstacles):
                 x, xd = P @ w, Pdot @ w
                 a = w @ alpha if (w >= 0).all() else alpha[w != 0].min()
             x, xd, D = x - ob.p[:, j], xd - ob.v[:, j], D_obs[j]
+            # sound form: a moving obstacle is the capsule it sweeps in outage_horizon s, unless
+            # the body is already past D of that capsule
+            speed = np.hypot(*ob.v[:, j])
+            length = cbf.outage_horizon * max(speed - SWEEP_MIN_SPEED, 0.0) if cbf.form == "sound" else 0.0
+            side = False
+            if length > 0:
+                S = ob.v[:, j] / speed * length
+                t = min(max((x @ S) / (S @ S), 0.0), 1.0)
+                if np.hypot(*(x - t * S)) >= D:
+                    x, side = x - t * S, 0.0 < t < 1.0
         sgn, eps = (-1.0, cbf.eps_max) if kind == "overstretch" else (1.0, cbf.eps)
         d = max(np.hypot(*x), 1e-9)
         n = x / d
@@ -126,7 +136,7 @@ def reference_rows(rb: RowBuilder, P, Pdot, ob: Obstacles):
             c, b = d * v_r * n, sgn * a * d * v_r + 0.5 * d * eps * h
         else:
             a = a * cbf.brake_fraction
-            v_t2 = max(xd @ xd - v_r**2, 0.0)
+            v_t2 = 0.0 if kind in ("agent_obstacle", "virtual_obstacle") and side else max(xd @ xd - v_r**2, 0.0)
             gap = sgn * (d - D) - cbf.margin
             if gap > 0:  # h = sqrt(2 a gap) + sgn v_r
                 root = np.sqrt(2 * a * gap)

@@ -16,6 +16,10 @@ from tools.backend_agreement import lockstep
 from tools.sim import run_sim, true_obstacles
 
 HARD_TOL = 1e-8  # same state, hard QP solved by both (docs/reproduction.md)
+# prob.solve's Clarabel at its default tolerances, where several rows beside one moving
+# obstacle's capsule share its normal (RowBuilder._sweep): measured 6.2e-8 on these random
+# states (2.6e-9 without capsules; cvxpy-param 1.4e-9)
+HARD_TOL_BY = {"cvxpy": 1e-7}
 SLACK_TOL = 1e-6  # same state, slack re-solve on both (measured <= 1.6e-7 on random states)
 
 
@@ -36,7 +40,7 @@ def test_backends_agree_on_random_states(form, backend):
         Ua, da = a.filter(P, Pdot, U_f, obs)
         Ub, db = b.filter(P, Pdot, U_f, obs)
         assert da.fallback == db.fallback
-        tol = SLACK_TOL if da.fallback else HARD_TOL
+        tol = SLACK_TOL if da.fallback else HARD_TOL_BY.get(backend, HARD_TOL)
         assert np.max(np.abs(Ua - Ub)) < tol, (da.fallback, db.fallback)
         n_active += bool(db.active)
     assert n_active > 50  # the sample exercises active constraints, not just the box
