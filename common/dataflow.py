@@ -209,14 +209,10 @@ class Node:
         return self._ports(self.bus.recv(timeout=timeout, sleep_in=self.sub[sleep_in] if sleep_in else None))
 
     def waiting_for(self, tick: int, *ports: str) -> str | None:
-        """The first of ports with an alive owner whose message of tick has not crossed: the
-        input a lockstep loop sleeps on (``recv(sleep_in=...)``), so its sample wakes the loop
-        with no hand-off between threads. No ports: every TICK input, in declared order."""
-        last, live = self.bus.last_tick, self.alive()
-        for p in ports or self._needs:
-            if any(owner in live and last.get(key, -1) < tick for key, owner in self._needs[p]):
-                return p
-        return None
+        """The first of ports (none given: every TICK input, in declared order) with a message
+        of tick still ``missing``: the input a lockstep loop sleeps on (``recv(sleep_in=...)``),
+        so its sample wakes the loop with no hand-off between threads."""
+        return next((p for p in ports or self._needs if self.missing(tick, p)), None)
 
     def poll(self, via: str | None = None) -> list[tuple[str, object]]:
         return self._ports((self.sub[via] if via else self.bus).poll())

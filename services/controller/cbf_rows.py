@@ -163,7 +163,6 @@ class RowBuilder:
         self._gain_cap = None if dt is None else np.maximum(1.0 / dt - self.eps, 0.0)
         # moving obstacles as the capsules they sweep in cbf.outage_horizon s (sound form: _sweep)
         self._horizon = cbf.outage_horizon if self.sound else 0.0
-        self._side: np.ndarray | None = None
 
     def obstacle_D(self, obstacles: Obstacles) -> np.ndarray:
         """Minimum centre distance per obstacle: the scenario's D_min, never
@@ -174,7 +173,8 @@ class RowBuilder:
         return D
 
     def relative(self, P: np.ndarray, Pdot: np.ndarray, obstacles: Obstacles):
-        """(X; Xdot) (4 x R: x, y, xdot, ydot of every row's relative body), row D, unused-row mask."""
+        """(X; Xdot) (4 x R: x, y, xdot, ydot of every row's relative body), row D, unused-row
+        mask, and the rows beside a capsule's side (``_sweep``; None: no capsule)."""
         if obstacles.m > self.m:
             obstacles = nearest(obstacles, P, self.m)
         m, n = obstacles.m, self.n
@@ -189,8 +189,8 @@ class RowBuilder:
         D = self.D_pair + self.O @ Dobs  # D_pair is 0 on obstacle rows
         unused = None if m == self.m else self._unused[m]
         XX = Z @ self._W
-        self._side = self._sweep(XX, obstacles.v, m, D) if self._horizon > 0 and m else None
-        return XX, D, unused
+        side = self._sweep(XX, obstacles.v, m, D) if self._horizon > 0 and m else None
+        return XX, D, unused, side
 
     def planning_discs(self, obstacles: Obstacles) -> tuple[np.ndarray, np.ndarray]:
         """(centres (2 x K), bounds (K)) for the detour (detour.py): every obstacle, and one that
@@ -274,7 +274,7 @@ class RowBuilder:
 
     def _build(self, P, Pdot, obstacles: Obstacles, override):
         """build() with override = None (the scenario's rows) or (a_paper (R,), widen (R,) | None)."""
-        XXdot, D, unused = self.relative(P, Pdot, obstacles)
+        XXdot, D, unused, side = self.relative(P, Pdot, obstacles)
         if override is not None and override[1] is not None:
             D = D + self.sgn * override[1]  # collision bounds grow, overstretch bounds shrink
         X, Xdot = XXdot[:2], XXdot[2:]
@@ -290,8 +290,8 @@ class RowBuilder:
             c, b, h = self._paper_rows(d, nxy, v_r, D, a_paper)
         else:
             v_t2 = np.maximum(sq[2] + sq[3] - v_r * v_r, 0.0)
-            if self._side is not None:  # beside a capsule the distance is to a line: no curvature
-                v_t2[self._side] = 0.0
+            if side is not None:  # beside a capsule the distance is to a line: no curvature
+                v_t2[side] = 0.0
             c, b, h = self._sound_rows(d, nxy, v_r, v_t2, D,
                                        None if a_paper is None else a_paper * self.cbf.brake_fraction)
         if self.sound:

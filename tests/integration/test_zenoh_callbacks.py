@@ -36,14 +36,15 @@ def test_callback_samples_and_presence_wake_a_loop_asleep_in_its_channel_without
         pubs = tx.publisher(tx.topics.cmd(0), Cmd), tx.publisher(tx.topics.state(0), State)
         assert all(p.wait_matched(WAIT) for p in pubs)
         got: list[int] = []
+        seen = threading.Event()  # the loop saw the late token
 
         def send():
             for k in range(50):
-                time.sleep(0.005)  # the loop is asleep in the channel when most of them come
+                time.sleep(0.005)  # pacing, not a wait: most of them come while the loop sleeps
                 pubs[1].put(state(k))
             with Bus("late", ns, connect=[ep]) as late:  # a token comes and goes: presence wakes
                 late.announce()
-                time.sleep(0.3)
+                seen.wait(WAIT)  # until the loop has seen it, however late it runs
             pubs[0].put(cmd(0))
 
         t = threading.Thread(target=send)
@@ -54,6 +55,8 @@ def test_callback_samples_and_presence_wake_a_loop_asleep_in_its_channel_without
             for d in rx.recv(timeout=0.5):  # each recv sleeps in the cmd channel
                 got.append(d.msg.tick)
             seen_late |= "late" in watch.alive
+            if seen_late:
+                seen.set()
         t.join()
         assert sorted(got) == sorted([*range(50), 0]) and seen_late, (got, seen_late)
     assert wake.VIOLATIONS == []

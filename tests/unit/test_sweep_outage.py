@@ -28,37 +28,40 @@ DT, D_MIN, OUTAGE_S = 0.02, 1.35, 2.0
 Q0, VQ, RADIUS = np.array([-9.0, 0.0]), np.array([0.7, 0.0]), 0.5
 
 
-def clearance(horizon: float, t0: float, who: list[int], t_end: float = 20.0) -> float:
-    """Smallest robot-obstacle centre distance minus D_min over the run, the robots in who
-    braking on their own for OUTAGE_S from t0 (all of them: no controller at all)."""
-    sc = make_scenario(dt=DT, cbf={"outage_horizon": horizon},
-                       obstacles=[{"center": Q0.tolist(), "radius": RADIUS, "velocity": VQ.tolist()}])
-    ctrl = Controller(sc, backend="daqp")
-    P, V = sc.start.astype(float).copy(), np.zeros((2, sc.n))
+def head_on(horizon: float):
+    return make_scenario(dt=DT, cbf={"outage_horizon": horizon},
+                         obstacles=[{"center": Q0.tolist(), "radius": RADIUS, "velocity": VQ.tolist()}])
+
+
+def clearance(sc, t0: float, who: list[int], t_end: float) -> float:
+    """Smallest robot-obstacle centre distance minus D_min over a flexform-sim-like run of sc
+    (its actuation noise included), the robots in who braking on their own for OUTAGE_S from t0
+    (all of them: no controller at all)."""
+    ctrl, rng = Controller(sc, backend="daqp"), np.random.default_rng(sc.seed)
+    P, V, dt = sc.start.astype(float).copy(), np.zeros((2, sc.n)), sc.dt
     worst = np.inf
-    for k in range(int(t_end / DT)):
-        t = k * DT
-        q = Q0 + VQ * t
+    for k in range(int(round(t_end / dt))):
+        t = k * dt
         out = np.zeros(sc.n, bool)
         out[who] = t0 <= t < t0 + OUTAGE_S
         if out.all():
-            U = brake(V, ctrl.alpha, DT)
+            U = brake(V, ctrl.alpha, dt)
         else:
-            U, _ = ctrl.step(P, V, Obstacles(q[:, None], VQ[:, None], np.array([RADIUS])), t,
-                             uncontrolled=out if out.any() else None)
+            U, _ = ctrl.step(P, V, true_obstacles(sc, t), t, uncontrolled=out if out.any() else None)
             U = U.copy()
-            U[:, out] = brake(V, ctrl.alpha, DT)[:, out]
-        P, V = P + V * DT + 0.5 * U * DT * DT, V + U * DT
-        q = Q0 + VQ * (t + DT)
-        worst = min(worst, float(np.min(np.hypot(P[0] - q[0], P[1] - q[1]))) - D_MIN)
-    return worst
+            U[:, out] = brake(V, ctrl.alpha, dt)[:, out]
+        U += rng.uniform(-1.0, 1.0, size=U.shape) * (sc.noise * sc.alpha)[None, :]
+        P, V = P + V * dt + 0.5 * U * dt * dt, V + U * dt
+        q = true_obstacles(sc, t + dt).p
+        worst = min(worst, float(np.min(np.hypot(P[0][:, None] - q[0], P[1][:, None] - q[1]))))
+    return worst - sc.cbf.d_min_obstacle
 
 
 @pytest.mark.parametrize("who", [[0], [0, 1, 2]], ids=["driver-0", "controller"])
 def test_an_outage_in_a_moving_obstacles_path_keeps_d_min(who):
     phases = (9.0, 11.0, 13.0)  # before, at and after the late dodge the old rows leave it
-    old = [clearance(0.0, t0, who) for t0 in phases]
-    new = [clearance(2.5, t0, who) for t0 in phases]
+    old = [clearance(head_on(0.0), t0, who, 20.0) for t0 in phases]
+    new = [clearance(head_on(2.5), t0, who, 20.0) for t0 in phases]
     assert min(old) < -0.5, old  # hit: it stood in the obstacle's path when it stopped answering
     assert min(new) >= -1e-3, new
 
@@ -92,23 +95,9 @@ def test_paper_s2_robot_3_frozen_in_obstacle_0s_path():
     """The chaos matrix's paper-s2 failure in flexform sim's setting: robot 3 braking on its own
     for 2 s from t = 7 s (in realtime the kill came at 10 s; here 7 s is where it stood in
     obstacle 0's path), the controller planning around it."""
-    def clearance_s2(horizon: float) -> float:
+    def paper_s2(horizon: float):
         sc = load_scenario("paper-s2")
-        sc = sc.replace(cbf=dataclasses.replace(sc.cbf, outage_horizon=horizon))
-        ctrl, rng = Controller(sc, backend="daqp"), np.random.default_rng(sc.seed)
-        P, V, dt = sc.start.astype(float).copy(), np.zeros((2, sc.n)), sc.dt
-        out, worst = np.zeros(sc.n, bool), np.inf
-        for k in range(int(14.0 / dt)):
-            t = k * dt
-            out[3] = 7.0 <= t < 7.0 + OUTAGE_S
-            U, _ = ctrl.step(P, V, true_obstacles(sc, t), t, uncontrolled=out if out.any() else None)
-            U = U.copy()
-            U[:, out] = brake(V, ctrl.alpha, dt)[:, out]
-            U += rng.uniform(-1.0, 1.0, size=U.shape) * (sc.noise * sc.alpha)[None, :]
-            P, V = P + V * dt + 0.5 * U * dt * dt, V + U * dt
-            q = true_obstacles(sc, t + dt).p
-            worst = min(worst, float(np.min(np.hypot(P[0][:, None] - q[0], P[1][:, None] - q[1]))))
-        return worst - sc.cbf.d_min_obstacle
+        return sc.replace(cbf=dataclasses.replace(sc.cbf, outage_horizon=horizon))
 
-    assert clearance_s2(0.0) < -0.3  # measured 443 mm past D_min
-    assert clearance_s2(2.5) >= 0.0
+    assert clearance(paper_s2(0.0), 7.0, [3], 14.0) < -0.3  # measured 443 mm past D_min
+    assert clearance(paper_s2(2.5), 7.0, [3], 14.0) >= 0.0
