@@ -163,6 +163,11 @@ class RowBuilder:
         self._gain_cap = None if dt is None else np.maximum(1.0 / dt - self.eps, 0.0)
         # moving obstacles as the capsules they sweep in cbf.outage_horizon s (sound form: _sweep)
         self._horizon = cbf.outage_horizon if self.sound else 0.0
+        # the rows that also brake against the bound itself inside the margin band (_sound_rows):
+        # between robots only. An obstacle row doing so pushes a body ahead of an obstacle that
+        # comes at it harder still, and the formation is herded (campaign seed 1, scene 134: not
+        # reached; sound, 150 scenes: 147 ok against 148 for pair rows only, both 0 violations)
+        self._band_rows = ~self.obstacle_row
 
     def obstacle_D(self, obstacles: Obstacles) -> np.ndarray:
         """Minimum centre distance per obstacle: the scenario's D_min, never
@@ -361,7 +366,9 @@ class RowBuilder:
         which the gap must reopen, and hdot >= -eps h + w with w the body's acceleration error
         (accel_error per robot). So an excursion decays (at restore_rate, 1/s) instead of
         being merely stopped, and a disturbance within w cannot deepen it. h is continuous at
-        gap = 0 (both sides give sgn v_r) and is reported as is.
+        gap = 0 (both sides give sgn v_r) and is reported as is. Between robots, a row in the
+        band (not past the bound) is also the braking row against the bound itself, gap + margin
+        in place of gap: whichever b is smaller (see _band_rows).
 
         Discrete time: near its bound the row's velocity gain eps + a/sqrt(2a gap) grows
         without bound, so each period's correction overshoots and the input chatters tick to
@@ -383,11 +390,24 @@ class RowBuilder:
         # d v_ret/dt = -restore_rate * svr while v_ret is below its cap
         k_ret = np.where(cbf.restore_rate * depth < cbf.restore_speed, cbf.restore_rate, 0.0)
         h = np.where(outside, svr + root, svr - v_ret)
+        b_out = eps * svr + self._braking_term(svr, root, a) + eps * root  # (the old rows' bits)
+        b_in = (eps + k_ret) * svr - eps * v_ret - self._w_err
+        band = ~outside & (depth < cbf.margin) & self._band_rows  # in the margin band, not yet past the bound
+        if band.any():
+            # a pair also brakes against the bound itself: the restoring row alone lets a pair
+            # that enters the band closing at v_r go on for about v_r / (eps + restore_rate)
+            # (paper-s1, driver-0 frozen: robot 3 entered at 0.25 m/s, slowed at 1.1 of its
+            # 3 m/s^2, and ended 3.8 mm past D_min). One row, so the stricter b is both rows.
+            root_d = np.sqrt(two_a * np.maximum(gap + cbf.margin, 0.0))
+            b_d = eps * svr + self._braking_term(svr, root_d, a) + eps * root_d
+            b_in = np.where(band, np.minimum(b_in, b_d), b_in)
+        b = np.where(outside, b_out, b_in) + sgn * v_t2 / d
+        return self._neg_sgn * nxy, b, h  # (c_x; c_y) = -sgn n
+
+    def _braking_term(self, svr, root, a):
+        """a v_r / sqrt(2a gap): the braking barrier's velocity term, its gain capped at 1/dt - eps."""
         term = a * svr / np.maximum(root, 1e-12)
         if self._gain_cap is not None:
             gain = np.minimum(a / np.maximum(root, 1e-12), self._gain_cap)
             term = np.where(gain < self._gain_cap, term, self._gain_cap * svr)
-        b_out = eps * svr + (term + eps * root)  # (the old rows' bits where the cap does not bind)
-        b_in = (eps + k_ret) * svr - eps * v_ret - self._w_err
-        b = np.where(outside, b_out, b_in) + sgn * v_t2 / d
-        return self._neg_sgn * nxy, b, h  # (c_x; c_y) = -sgn n
+        return term

@@ -151,6 +151,9 @@ def reference_rows(rb: RowBuilder, P, Pdot, ob: Obstacles):
                                        2.0 if kind != "virtual_obstacle" else np.abs(rb.virtual[i]).sum())
                 # hdot = sgn (n^T U + v_t^2/d) - dv_ret >= -eps h + w
                 b = sgn * v_t2 / d - dv_ret + eps * h - w
+                if -gap < cbf.margin and kind == "agent_agent":  # band: also braking against D
+                    root = np.sqrt(2 * a * (gap + cbf.margin))
+                    b = min(b, eps * sgn * v_r + sgn * v_t2 / d + a * sgn * v_r / root + eps * root)
             c = -sgn * n
         rows.append((c[0], c[1], min(max(b, -BIG), BIG), h))
     return np.array(rows).T

@@ -77,3 +77,16 @@ def test_both_backends_pin_the_uncontrolled_input(backend):
     other = Controller(sc, backend="daqp" if backend == "cvxpy" else "cvxpy")
     U2, _ = other.filter(P, V, U_f, None, UNCONTROLLED)
     assert np.allclose(U, U2, atol=1e-5)
+
+
+def test_entering_the_margin_band_closing_stops_short_of_d_min():
+    """paper-s1 with driver-0 frozen (realtime, seeds 1-3): robot 3, following at 0.25 m/s,
+    entered the 3 cm margin band of a robot that had stopped; the band's restoring row alone
+    slowed it at about (eps + restore_rate) v_r and it ended 3.8 mm past D_min (here: 18 mm).
+    The band also brakes against D_min itself, so the pair stops at it at the latest."""
+    margin = make_scenario().cbf.margin
+    P = np.array([[0.0, D_MIN + margin - 0.001, 1.5], [0.0, 0.0, 4.0]])
+    V = np.array([[0.25, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    U_f = np.array([[5.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    d = rollout(P, V, U_f, plan_around=True, T=2.0)
+    assert d.min() >= D_MIN - 5e-4, d.min()
