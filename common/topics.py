@@ -176,10 +176,10 @@ class Topics:
     def faults(self) -> str:
         return self._k("admin/faults")
 
-    def hello(self, service: str) -> str:
-        """The start-up handshake's key of one service (common.bus.Bus.hello): outside flexform/<ns>/,
-        so that no observer of the namespace (the recorder's **) matches it."""
-        return f"{ROOT}-hello/{self.ns}/{validate_service(service)}"
+    def hello(self, service: str | None = None) -> str:
+        """The start-up handshake's key of one service (common.bus.Bus.hello), or ``*`` for all:
+        outside flexform/<ns>/, so that no observer of the namespace (the recorder's **) matches it."""
+        return f"{ROOT}-hello/{self.ns}/{'*' if service is None else validate_service(service)}"
 
     def alive(self, service: str | None = None) -> str:
         """Liveliness token key of one service, or ``alive/*`` for all."""
