@@ -17,6 +17,20 @@ the map against `get_problem_data` on random parameter values, the index arrays
 against `invert` on a second probe; a CVXPY upgrade that changes these private
 structures fails at construction, loudly (tests/unit/test_qp_param_guard.py).
 
+A robot pinned through its bounds (lo = hi: core.py fixes an uncontrolled robot's input
+at its braking) is not handed to Clarabel as lo = hi, two bound rows with no interior
+between them: the fixed entries are eliminated from the solver's data instead
+(`_Solver.fix`, `_Solver.solve`). Their bounds in the compiled map are a wide box,
+b -= A[:, j] val_j, A's column j is zeroed (its stored entries kept: the pattern never
+changes), q += P[:, j] val_j off the diagonal, and u_j = val_j exactly. It is the same QP.
+Measured at 300 instances each, the three runs interleaved (Clarabel iterations, hard plus
+relaxed on the ticks that need it): paper-s2's run states, one robot pinned, mean 15.1 ->
+14.4, p99 35 -> 31; random states (most relaxed) 28.3 -> 25.7, p99 40 -> 34; from DAQP
+7.8e-11 -> 5.7e-11 and 2.3e-9 -> 8.7e-10. Not more: pinned at its own optimum, lo = hi
+costs nothing (10.80 iterations, unpinned 10.79); the pinned ticks' extra iterations
+(unpinned: 10.8) are their QPs' own, more of them relaxed (13 of 300 run states, 0 unpinned).
+AlmostSolved stays rare either way (relaxed QPs; 4 before, 1 after in 6000 pinned states).
+
 Compiles are cached per row set (the body map M and the slack weight: what the
 compiled map depends on), so every Controller of a scene after the first costs only
 its own solvers. `check_every = k` re-solves every k-th QP with CVXPY's `prob.solve`
@@ -260,9 +274,12 @@ class CheckStats:
 
 
 class _Solver:
-    """One compiled problem with its own persistent Clarabel solver and parameter vector."""
+    """One compiled problem with its own persistent Clarabel solver and parameter vector.
 
-    def __init__(self, c: CompiledProblem, settings: dict):
+    u_cols: the entries of Clarabel's x that are u = [U_x; U_y], in u's order; any of them
+    can be fixed (`fix`) and is then eliminated from the data each solve hands the solver."""
+
+    def __init__(self, c: CompiledProblem, settings: dict, u_cols: np.ndarray):
         import clarabel
 
         self.c = c
@@ -275,11 +292,62 @@ class _Solver:
         self._clarabel = clarabel
         self.solver = None  # built on the first solve, from that tick's data
         self.iterations = 0
+        # Each u column of the solver's A and of the full (symmetric) P, once: its stored
+        # entries of A (one contiguous run of A's values, CSC) and their rows, its entries of
+        # P off the diagonal (the coupling to the other variables, none in (35) as written).
+        # An eliminated entry keeps only its own objective term: it must be strictly convex.
+        u_cols = np.asarray(u_cols, np.intp)
+        diag = c.P.diagonal()[u_cols]
+        if not np.all(diag > 0):
+            raise CompileCheckError(f"P's diagonal at u is {diag}: a fixed u entry would be left free")
+        ptr, ind = c.A_pattern.indptr, c.A_pattern.indices
+        self._a_pos = [np.arange(ptr[j], ptr[j + 1]) for j in u_cols]
+        self._a_rows = [ind[ptr[j]:ptr[j + 1]] for j in u_cols]
+        P_full = sp.csc_array(c.P + c.P.T - sp.diags_array(c.P.diagonal()))
+        cols = [P_full[:, [j]].tocoo() for j in u_cols]
+        self._p_rows = [k.row[k.row != j].astype(np.intp) for k, j in zip(cols, u_cols, strict=True)]
+        self._p_vals = [k.data[k.row != j] for k, j in zip(cols, u_cols, strict=True)]
+        self._fix_cache: dict[bytes, tuple] = {}
+        self._elim = None  # (A positions, their rows, val per position, P rows, P values) or None
+
+    def fix(self, idx: np.ndarray | None, val: np.ndarray | None) -> None:
+        """Fix u[idx] = val in the next solves (None: nothing fixed).
+
+        Called every tick while a robot is pinned (its braking changes): the index arrays
+        depend only on which entries are fixed, so they are kept per set; only the values
+        are repeated here."""
+        if idx is None or not len(idx):
+            self._elim = None
+            return
+        key = idx.tobytes()
+        if key not in self._fix_cache:
+            a_n = np.array([len(self._a_pos[i]) for i in idx])
+            p_n = np.array([len(self._p_rows[i]) for i in idx])
+            self._fix_cache[key] = (
+                np.concatenate([self._a_pos[i] for i in idx]), np.concatenate([self._a_rows[i] for i in idx]), a_n,
+                np.concatenate([self._p_rows[i] for i in idx]), np.concatenate([self._p_vals[i] for i in idx]), p_n)
+        a_pos, a_rows, a_n, p_rows, p_vals, p_n = self._fix_cache[key]
+        p_val = p_vals * np.repeat(val, p_n) if len(p_rows) else p_vals
+        self._elim = (a_pos, a_rows, np.repeat(val, a_n), p_rows, p_val)
 
     def solve(self) -> tuple[str, np.ndarray | None]:
-        """(CVXPY's status name, Clarabel's x or None) for the current p."""
+        """(CVXPY's status name, Clarabel's x or None) for the current p (fixed entries eliminated)."""
         c = self.c
         q, A, b = c.data(self.p)
+        if self._elim is not None:
+            # x_j = val_j moves A[:, j] val_j to the right-hand side (A x + s = b) and
+            # P[:, j] val_j into the linear term; the zeroed column leaves x_j only its own
+            # objective term and its (wide) bound rows 0 + s = b > 0: in the interior, discarded.
+            # The ux and uy entries of a robot share rows: subtract.at, not b[rows] -= ...
+            a_pos, a_rows, a_val, p_rows, p_val = self._elim
+            np.subtract.at(b, a_rows, A[a_pos] * a_val)
+            A[a_pos] = 0.0
+            if len(p_rows):
+                np.add.at(q, p_rows, p_val)
+            # q_j is kept: x_j sits at its own optimum -q_j / P_jj (u_f = val: core.py), so both
+            # costs keep the constant the lo = hi QP had, which Clarabel's relative gap is measured
+            # against. q_j = 0 (x_j = 0) measured no better: 2 AlmostSolved against 1 in the same
+            # 6000 pinned states, +0.2 iterations mean.
         if self.solver is None:
             pattern = sp.csc_array((A, c.A_pattern.indices, c.A_pattern.indptr), shape=c.A_pattern.shape)
             self.solver = self._clarabel.DefaultSolver(c.P, q, pattern, b, c.cones, self.settings)
@@ -307,26 +375,47 @@ class CvxpyParamQP:
         self.compiled = compiled_for(M, slack_weight)
         model = self.compiled.model
         self.alpha = np.asarray(alpha, float)
-        self.hard = _Solver(self.compiled.hard, HARD_SETTINGS if hard_settings is None else hard_settings)
-        self.soft = _Solver(self.compiled.soft, SOFT_SETTINGS if soft_settings is None else soft_settings)
+        self._box = np.concatenate((self.alpha, self.alpha))
+        hard, soft = self.compiled.hard, self.compiled.soft
+        self.hard = _Solver(hard, HARD_SETTINGS if hard_settings is None else hard_settings, self._u_cols(hard))
+        self.soft = _Solver(soft, SOFT_SETTINGS if soft_settings is None else soft_settings, self._u_cols(soft))
         # u_f, c_x, c_y, b in the order solve() receives them; the bounds set_bounds writes
         self._tick_params = (model.ufx, model.ufy, model.cx, model.cy, model.b)
         self._bound_params = (model.lox, model.loy, model.hix, model.hiy)
+        # their entries of each solver's p in [lo; hi]'s order: one write per solver a tick
+        # (a pinned robot's bounds change every tick: set_bounds took ~30 us with 16 slice
+        # writes, ~15 us with these two, both on a loaded 2-core machine)
+        self._bound_pos = [np.concatenate([np.arange(s.c.slices[par.id].start, s.c.slices[par.id].stop)
+                                           for par in self._bound_params]) for s in (self.hard, self.soft)]
         self.check_every = check_every
         self.check = CheckStats()
         self.resolved = 0  # solves handed to prob.solve because Clarabel was only "almost" there
         self._solves = 0
         self.set_bounds(None, None)
 
+    def _u_cols(self, c: CompiledProblem) -> np.ndarray:
+        """The entries of c's x that are u = [U_x; U_y]."""
+        model = self.compiled.model
+        return np.concatenate((c.var_index[model.ux.id], c.var_index[model.uy.id]))
+
     def set_bounds(self, lo: np.ndarray | None, hi: np.ndarray | None) -> None:
-        """Bounds of u = [U_x; U_y] (2N each) for the next solves; None: the box."""
-        a = self.alpha
-        lo = np.concatenate((-a, -a)) if lo is None else np.asarray(lo, float)
-        hi = np.concatenate((a, a)) if hi is None else np.asarray(hi, float)
-        n = len(a)
-        for s in (self.hard, self.soft):
-            for par, val in zip(self._bound_params, (lo[:n], lo[n:], hi[:n], hi[n:]), strict=True):
-                s.p[s.c.slices[par.id]] = val
+        """Bounds of u = [U_x; U_y] (2N each) for the next solves; None: the box.
+
+        An entry with lo == hi is fixed there: the solvers eliminate it (`_Solver.fix`), and
+        the compiled map gets a wide box ±(|val| + alpha + 1) for it instead, so none of its
+        bound rows is 0 <= 0 (the eliminated rows read 0 + s = b with b >= alpha + 1)."""
+        lo = -self._box if lo is None else np.array(lo, float)
+        hi = self._box if hi is None else np.array(hi, float)
+        self._lo, self._hi = lo, hi  # the QP's own bounds: what prob.solve is handed
+        lohi = np.concatenate((lo, hi))
+        fixed = np.flatnonzero(lo == hi)
+        self._fixed = (fixed, lo[fixed]) if len(fixed) else None
+        if self._fixed is not None:
+            wide = np.abs(lo[fixed]) + self._box[fixed] + 1.0
+            lohi[fixed], lohi[len(lo) + fixed] = -wide, wide
+        for s, pos in zip((self.hard, self.soft), self._bound_pos, strict=True):
+            s.p[pos] = lohi
+            s.fix(*(self._fixed or (None, None)))
 
     def solve(self, u_f, A, b, c_x, c_y) -> QPResult:
         return self._run(self.hard, u_f, c_x, c_y, b, slack=False)
@@ -352,6 +441,8 @@ class CvxpyParamQP:
             idx, model = s.c.var_index, self.compiled.model
             u = np.concatenate((x[idx[model.ux.id]], x[idx[model.uy.id]]))
             sl = recover(model.s, x[idx[model.s.id]]) if slack else None
+        if u is not None and self._fixed is not None:
+            u[self._fixed[0]] = self._fixed[1]  # eliminated (or prob.solve's ~val): exactly val
         ms = (time.perf_counter() - t0) * 1e3
         res = QPResult(u is not None, u, status, ms, sl)
         self._solves += 1
@@ -360,13 +451,20 @@ class CvxpyParamQP:
         return res
 
     def _by_prob_solve(self, s: _Solver, slack: bool):
-        """(status, u, slack) from CVXPY's own prob.solve on the current parameter values."""
+        """(status, u, slack) from CVXPY's own prob.solve on the current parameter values.
+
+        With the QP's own bounds (lo = hi where fixed), not the wide box the compiled map gets:
+        prob.solve knows nothing of the elimination, and it is the reference."""
         import cvxpy as cp
 
         model = self.compiled.model
         prob = s.c.prob
         for par in prob.parameters():
             par.value = s.p[s.c.slices[par.id]]
+        n = len(self.alpha)
+        lo, hi = self._lo, self._hi
+        for par, val in zip(self._bound_params, (lo[:n], lo[n:], hi[:n], hi[n:]), strict=True):
+            par.value = val
         try:
             prob.solve(**(model.opts_soft if slack else model.opts))
             status = prob.status
