@@ -97,7 +97,8 @@ class Supervisor:
     def __init__(self, stack: Stack, scenario: Scenario, scenario_path: str, run_dir: Path, *,
                  ns: str, realtime: bool = False, seed: int | None = None, quiet: bool = False,
                  extra_args: dict[str, list[str]] | None = None, faults: Path | None = None,
-                 only: set[str] | None = None, port: int | None = None, host: str = "127.0.0.1"):
+                 only: set[str] | None = None, port: int | None = None, host: str = "127.0.0.1",
+                 observers: tuple[str, ...] = ()):
         check_stack(stack)  # before anything starts: every required input has a publisher
         self.stack, self.sc, self.run_dir = stack, scenario, run_dir
         self.ns, self.realtime, self.quiet = ns, realtime, quiet
@@ -118,8 +119,12 @@ class Supervisor:
         heard_by = consumers(stack, scenario.n)  # the start-up handshake (common.dataflow.Node.announce)
 
         # The world waits for every participant before tick 0, also those started elsewhere
-        # (--only: a real driver or tracker brought up by hand must come up in time).
+        # (--only: a real driver or tracker brought up by hand must come up in time), and for
+        # observers outside the stack (up --wait-for: a `flexform monitor --connect` started
+        # first), which must also have heard the world: tick 0's truth reaches them.
         participants = [n for sp in stack.processes if sp.wait and sp.name != WORLD for n in names(sp)]
+        participants += [o for o in observers if o not in participants]
+        heard_by[WORLD] = list(dict.fromkeys([*heard_by.get(WORLD, []), *observers]))
         for spec in stack.processes:
             for i, name in enumerate(names(spec)):
                 if only is not None and spec.name not in only and name not in only:

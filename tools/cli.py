@@ -96,6 +96,14 @@ def cmd_up(args: argparse.Namespace) -> int:
         unknown = sorted(only - known)
         if unknown:
             raise ConfigError(stack.source, "--only", f"unknown service {unknown[0]!r}; expected one of {sorted(known)}")
+    observers: tuple[str, ...] = ()
+    if args.wait_for:
+        from common.topics import validate_service
+
+        try:
+            observers = tuple(validate_service(x.strip()) for x in args.wait_for.split(",") if x.strip())
+        except ValueError as e:
+            raise ConfigError(stack.source, "--wait-for", str(e)) from None
     faults = None
     if args.faults:
         faults = Path(args.faults)
@@ -104,7 +112,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         _check_faults_file(faults)
     sup = Supervisor(stack, sc, scenario_path, out, ns=ns, realtime=args.realtime, seed=args.seed,
                      quiet=args.quiet, extra_args=extra, faults=faults, only=only, port=args.port,
-                     host=args.host)
+                     host=args.host, observers=observers)
     sup.run()
     s = json.loads((out / "summary.json").read_text())
     from tools.stack_report import summary_table
@@ -209,6 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--no-record", action="store_true", help="do not run the MCAP recorder")
     u.add_argument("--monitor", action="store_true", help="also run the Rerun monitor (flexform monitor --spawn)")
     u.add_argument("--only", metavar="S,..", help="start only these services (others are brought up elsewhere)")
+    u.add_argument("--wait-for", metavar="S,..",
+                   help="tick 0 also waits for these services outside the stack (e.g. a `flexform monitor "
+                        "--connect` started first: it sees the run from its start)")
     u.add_argument("--quiet", action="store_true", help="no live status line")
     u.add_argument("--allow-unsafe-start", action="store_true", help=UNSAFE_START_HELP)
     u.set_defaults(func=cmd_up)

@@ -181,11 +181,13 @@ def test_live_monitor_during_a_run(tmp_path):
     rrd = tmp_path / "x.rrd"
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    # Started first, it connects once the stack listens; the world does not wait for it.
-    # Realtime: a lockstep stack's real-time processes keep an ordinary process off the CPU
-    # for most of a run (a few frames in a 3 s run), which is not what this test is about.
+    # Started first, it connects once the stack listens; `--wait-for monitor` holds tick 0 until
+    # it has heard the world (without it, under a busy core the monitor came up after the 3 s
+    # run: an .rrd with status plots and no truth). Realtime: a lockstep stack's real-time
+    # processes keep an ordinary process off the CPU for most of a run (a few frames in a 3 s
+    # run), which is not what this test is about.
     mon = monitor("--save", str(rrd), "--ns", ns, "--connect", endpoint, "--scenario", str(sc))
-    up = Up(str(sc), "--realtime", "--port", str(port), out=tmp_path / "run", ns=ns)
+    up = Up(str(sc), "--realtime", "--port", str(port), "--wait-for", "monitor", out=tmp_path / "run", ns=ns)
     try:
         with Bus("t-mon-watch", ns, connect=[endpoint]) as bus:
             assert bus.watch_alive("monitor").wait_for(["monitor"], timeout=60), "no alive/monitor token"

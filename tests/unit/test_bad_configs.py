@@ -118,6 +118,10 @@ def cases(tmp_path: Path):
         ns = f"t-bad-{uuid.uuid4().hex[:8]}"
         out.append((f"faults:{name}", ["up", "paper-s1", "--faults", str(path), "--ns", ns,
                                        "--out", str(tmp_path / f"up-{name}")], path, field, ns))
+    ns = f"t-bad-{uuid.uuid4().hex[:8]}"
+    out.append(("up:wait_for_bad_name", ["up", "paper-s1", "--wait-for", "monitor,bad name", "--ns", ns,
+                                         "--out", str(tmp_path / "up-wait-for")],
+                REPO / "deploy" / "stacks" / "default.toml", "--wait-for", ns))
     return out
 
 
