@@ -71,7 +71,16 @@ from typing import NamedTuple
 import msgspec
 import zenoh
 
-from common.env import ENV_CONNECT, ENV_FAULTS, ENV_LISTEN, ENV_MODE, ENV_RUN_DIR, ENV_SEED
+from common.credentials import read_password
+from common.env import (
+    ENV_CONNECT,
+    ENV_CREDENTIALS,
+    ENV_FAULTS,
+    ENV_LISTEN,
+    ENV_MODE,
+    ENV_RUN_DIR,
+    ENV_SEED,
+)
 from common.messages import FaultPolicyMsg, Message, MessageError, decode, encode, type_for_key
 from common.presence import AliveWatch
 from common.receive import MAX_TICKS_AHEAD, NodeFaults, TickGuard
@@ -326,9 +335,12 @@ class Bus:
 
     def __init__(self, service: str, ns: str, *, profile: str | os.PathLike | None = None,
                  connect: Iterable[str] | None = None, listen: Iterable[str] | None = None,
-                 mode: str | None = None, fault_layer: bool = True):
+                 mode: str | None = None, fault_layer: bool = True, identity: str | None = None,
+                 credentials: str | os.PathLike | None = None):
         """mode: lockstep|realtime (default FLEXFORM_MODE; unset = the clock decides, see now()).
-        fault_layer=False: no faults at all, no admin/faults subscription (observers)."""
+        fault_layer=False: no faults at all, no admin/faults subscription (observers).
+        credentials (default FLEXFORM_CREDENTIALS): a secure run's credentials file; the session
+        logs in to the router as ``identity`` (default the service) with its password there."""
         self.service = validate_service(service)
         self.topics = Topics(ns)
         self.ns = ns
@@ -370,8 +382,20 @@ class Bus:
             eps = endpoints(arg, env)
             if eps is not None:
                 conf.insert_json5(f"{name}/endpoints", msgspec.json.encode(eps).decode())
+        creds = credentials or os.environ.get(ENV_CREDENTIALS)
+        if creds:  # CredentialsError (a ValueError) names the file: unreadable, shared, no line for us
+            who = validate_service(identity or service)
+            login = {"user": who, "password": read_password(creds, who)}
+            conf.insert_json5("transport/auth/usrpwd", msgspec.json.encode(login).decode())
         set_runtime()  # before Zenoh starts its thread pools (at the process's first open)
-        self.session = zenoh.open(conf)
+        try:
+            self.session = zenoh.open(conf)
+        except zenoh.ZError as e:
+            if not creds:
+                raise
+            # a client refused at the handshake (wrong password, no router): say who and where
+            raise ConnectionRefusedError(f"{service}: cannot log in to the router at "
+                                         f"{endpoints(connect, ENV_CONNECT)} as {who}: {e}") from None
         close_at_exit(self)
         if self.faults is not None:  # internal: its messages change the policy, never reach the loop
             self._admin = Subscription(self, self.topics.faults(), FaultPolicyMsg, False, None, 1000)

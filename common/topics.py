@@ -68,6 +68,7 @@ TRACKER = "tracker"
 CONTROLLER = "controller"
 RECORDER = "recorder"
 SUPERVISOR = "supervisor"
+ROUTER = "router"  # a secure run's Zenoh router (services.router)
 
 
 def relative(topic: str, i: int | None = None) -> str:

@@ -13,6 +13,9 @@ STACK_DIR = Path(__file__).resolve().parent / "stacks"
 
 
 RESTART_POLICIES = ("never", "on-failure", "always")
+# "none": a peer mesh on loopback, no access control; "usrpwd": a router with access control,
+# every process its client with its own login (docs/security.md)
+SECURITY = ("none", "usrpwd")
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,7 @@ class Stack:
     hold_reached_s: float = 1.0  # a run ends once the target is reached and held this long (sim time)
     stall_timeout_s: float = 60.0  # wall s without a new tick before a started run counts as failed
     cpu_latency_us: int | None = None  # a PM QoS request held during the run (common.sched.CpuLatency)
+    security: str = "none"  # one of SECURITY
 
 
 def resolve_stack_path(name_or_path: str | Path) -> Path | None:
@@ -79,6 +83,7 @@ def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
     if cpu_latency is not None and (isinstance(cpu_latency, bool) or not isinstance(cpu_latency, int)
                                     or not 0 <= cpu_latency <= 2_000_000_000):
         raise r.fail("cpu_latency_us", f"expected an integer number of microseconds >= 0, got {cpu_latency!r}")
+    security = r.choice("security", SECURITY, "none")
     procs = r.get("process")
     if not isinstance(procs, list) or not procs:
         raise r.fail("process", "expected at least one [[process]] table")
@@ -117,5 +122,5 @@ def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
         raise r.fail("process", "expected a [[process]] named \"world\" (the plant and the clock)")
     return Stack(name=name, source=source, scenario=sc, processes=tuple(specs), zenoh_profile=profile,
                  readiness_timeout=ready, hold_reached_s=hold, stall_timeout_s=stall,
-                 cpu_latency_us=cpu_latency)
+                 cpu_latency_us=cpu_latency, security=security)
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from common.env import (
     ENV_CONNECT,
+    ENV_CREDENTIALS,
     ENV_FAULTS,
     ENV_MODE,
     ENV_RT_PRIORITY,
@@ -37,9 +38,9 @@ from common.env import (
 from common.messages import Event
 from common.scenario import Scenario
 from common.sched import CpuLatency, set_rt_priority
-from common.topics import CONTROLLER, RECORDER, SUPERVISOR, WORLD, robot_service
+from common.topics import CONTROLLER, RECORDER, ROUTER, SUPERVISOR, WORLD, robot_service
 from common.verdict import run_exit_code
-from deploy.graph import check_stack, consumers
+from deploy.graph import check_stack, consumers, ports_of
 from deploy.run_summary import Books, RunRecord, read_stats
 from deploy.stack import ProcessSpec, Stack
 
@@ -133,19 +134,63 @@ class Supervisor:
                     argv += ["--wait-for", ",".join(participants), "--ready-timeout", str(stack.readiness_timeout),
                              "--hold", repr(stack.hold_reached_s)]
                 self.children.append(Child(spec, name, argv, run_dir / "logs" / f"{name}.log"))
+        self.secure = stack.security != "none"
+        self.router = self._router(common, ()) if self.secure else None
         self.env = {**os.environ, ENV_CONNECT: f"tcp/{host}:{self.port}",
-                    ENV_ZENOH_PROFILE: stack.zenoh_profile, ENV_RUN_DIR: str(run_dir),
+                    ENV_ZENOH_PROFILE: "secure" if self.secure else stack.zenoh_profile, ENV_RUN_DIR: str(run_dir),
                     ENV_SEED: str(self.seed), ENV_MODE: "realtime" if realtime else "lockstep",
                     ENV_STACK_FILE: str(Path(stack.source).resolve()), "PYTHONUNBUFFERED": "1"}
         for var in BLAS_THREAD_VARS:  # each node does small linear algebra on 2 cores: BLAS worker
             self.env.setdefault(var, "1")  # threads only spin and steal CPU from the other nodes
         self.env.pop(ENV_FAULTS, None)  # only --faults decides, never a stray environment
+        self.env.pop(ENV_CREDENTIALS, None)
+        if self.secure:
+            self.env[ENV_CREDENTIALS] = str(self.credentials)
         self.env.pop(ENV_RT_PRIORITY, None)  # only the stack file's rt_priority decides
         if faults is not None:
             self.env[ENV_FAULTS] = str(Path(faults).resolve())
         self.interrupted = False
         self.failed: str | None = None
         self.events = None  # the supervisor/events publisher while the bus is open
+
+    def _router(self, common: list[str], observers: tuple[str, ...]) -> Child:
+        """A secure run: the credentials of every identity (common.credentials) and the router's
+        configuration (listen, logins, the ACL of this stack: common.acl), both in the run
+        folder; the router is started first and stopped last (run)."""
+        from common.acl import ADMIN, MONITOR, access_control, grants
+        from common.credentials import FILE_NAME, write_credentials
+
+        ports = [p for p in (ports_of(sp.module) for sp in self.stack.processes) if p is not None]
+        table = grants(self.ns, ports, self.sc.n, extra=(SUPERVISOR, ADMIN, MONITOR, *observers))
+        identities = sorted({g.identity for g in table})
+        self.credentials = write_credentials(self.run_dir / FILE_NAME, identities)
+        conf = {"mode": "router", "listen": {"endpoints": [f"tcp/{self.host}:{self.port}"]},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                "transport": {"auth": {"usrpwd": {"dictionary_file": str(self.credentials.resolve())}}},
+                "access_control": access_control(self.ns, table, by="usernames")}
+        path = self.run_dir / "router.json"
+        path.write_text(json.dumps(conf, indent=1) + "\n")
+        spec = ProcessSpec(name=ROUTER, module="services.router", restart="on-failure", max_restarts=5, wait=False)
+        argv = [sys.executable, "-m", spec.module, *common, "--config", str(path.resolve())]
+        return Child(spec, ROUTER, argv, self.run_dir / "logs" / f"{ROUTER}.log")
+
+    def _start_router(self) -> bool:
+        """Start the router and wait (readiness_timeout) until it accepts connections."""
+        sched = self.router.start(self.env)
+        self.say(f"event=spawn service={ROUTER} pid={self.router.proc.pid} sched={sched!r}")
+        deadline = time.monotonic() + self.stack.readiness_timeout
+        while self.router.running and time.monotonic() < deadline and not self.interrupted:
+            try:
+                with socket.create_connection((self.host, self.port), timeout=0.2):
+                    self.say(f"event=ready service={ROUTER} pid={self.router.proc.pid}")
+                    return True
+            except OSError:
+                time.sleep(0.05)
+        why = f"exited with code {self.router.proc.poll()}" if not self.router.running else "not ready in time"
+        self.say(f"event=not_ready service={ROUTER} reason={why}")
+        sys.stderr.write(f"flexform: {ROUTER} {why}; see {self.router.log_path}\n")
+        self.failed = ROUTER
+        return False
 
     def say(self, msg: str) -> None:
         self.log.write(f"{time.strftime('%H:%M:%S')} service=supervisor {msg}\n")
@@ -162,9 +207,14 @@ class Supervisor:
         book = Books(self.sc, self.stack.hold_reached_s)
         self.cpu_latency = CpuLatency(self.stack.cpu_latency_us)  # held until this process ends
         try:
-            # no fault layer: the supervisor keeps the books from what was really sent
-            with Bus(SUPERVISOR, self.ns, profile=self.stack.zenoh_profile,
-                     listen=[f"tcp/{self.host}:{self.port}"], connect=[], fault_layer=False) as bus:
+            if self.router is not None and not self._start_router():
+                return self._finish(book, wall0, EXIT_SERVICE_FAILED)
+            # no fault layer: the supervisor keeps the books from what was really sent. A secure
+            # run: a client of the router; otherwise the rendezvous the peers meet through.
+            endpoint = f"tcp/{self.host}:{self.port}"
+            links = dict(profile="secure", connect=[endpoint], listen=[], credentials=self.credentials) \
+                if self.secure else dict(profile=self.stack.zenoh_profile, listen=[endpoint], connect=[])
+            with Bus(SUPERVISOR, self.ns, fault_layer=False, **links) as bus:
                 T = bus.topics
                 bus.subscribe(T.truth(), Truth, n_robots=self.sc.n)
                 bus.subscribe(T.status(), ControllerStatus)
@@ -179,7 +229,8 @@ class Supervisor:
                 (self.run_dir / "stack.json").write_text(json.dumps({
                     "ns": self.ns, "connect": f"tcp/{self.host}:{self.port}", "port": self.port,
                     "supervisor_pid": os.getpid(), "mode": "realtime" if self.realtime else "lockstep",
-                    "scenario": self.sc.name, "stack": self.stack.name}, indent=2) + "\n")
+                    "scenario": self.sc.name, "stack": self.stack.name, "security": self.stack.security},
+                    indent=2) + "\n")
                 if not self._start_all(alive):
                     return self._finish(book, wall0, EXIT_SERVICE_FAILED)
                 last_line = 0.0
@@ -207,6 +258,8 @@ class Supervisor:
                 return self._finish(book, wall0, code)
         finally:
             self.stop_all()
+            if self.router is not None and self.router.running:  # last: everyone else is its client
+                self._stop_wave([self.router])
             self.cpu_latency.release()
             signal.signal(signal.SIGINT, prev)
             self.log.close()

@@ -88,7 +88,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     if args.monitor and not any(sp.name == "monitor" for sp in procs):
         procs.append(ProcessSpec(name="monitor", module="tools.monitor", args=("--spawn",), restart="never",
                                  wait=False))
-    stack = replace(stack, processes=tuple(procs))
+    stack = replace(stack, processes=tuple(procs), security="usrpwd" if args.secure else stack.security)
     only = None
     if args.only:
         only = {x.strip() for x in args.only.split(",") if x.strip()}
@@ -206,6 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--port", type=int, help="rendezvous port other tools connect to (default: a free one)")
     u.add_argument("--host", default="127.0.0.1",
                    help="address the rendezvous listens on (a LAN address for services on other hosts)")
+    u.add_argument("--secure", action="store_true",
+                   help="a router with access control, every service its client with its own login "
+                        "(the stack file's security = \"usrpwd\"; docs/security.md)")
     u.add_argument("--no-record", action="store_true", help="do not run the MCAP recorder")
     u.add_argument("--monitor", action="store_true", help="also run the Rerun monitor (flexform monitor --spawn)")
     u.add_argument("--only", metavar="S,..", help="start only these services (others are brought up elsewhere)")

@@ -84,7 +84,12 @@ def send(args: argparse.Namespace) -> int:
         port, run_ns = _supervisor_endpoint(run)
         ns = ns or run_ns
         connect = connect or [f"tcp/127.0.0.1:{port}"]
-    with Bus(f"faults-cli-{os.getpid()}", ns, connect=connect, fault_layer=False) as bus:
+    from common.acl import ADMIN
+    from common.credentials import run_login
+
+    # a secure run: logged in as admin, the one identity that may change the fault policy
+    with Bus(f"faults-cli-{os.getpid()}", ns, connect=connect, fault_layer=False, identity=ADMIN,
+             **run_login(run)) as bus:
         try:
             return _send(bus, msg, run, ns, connect)
         finally:

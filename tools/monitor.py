@@ -158,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
             return code
         scene = scene or Scene()
         open_sinks(rec, args, blueprint(scene, live=True))
-        return live(rec, ns, connect, args.profile, scene, args.rate)
+        return live(rec, ns, connect, args.profile, scene, args.rate, Path(args.run) if args.run else None)
     finally:
         try:
             rec.flush(timeout_sec=3.0)
@@ -221,14 +221,16 @@ def _install_signals(stop: threading.Event) -> None:
 # ------------------------------------------------------------------ live
 
 def live(rec: rr.RecordingStream, ns: str, connect: list[str] | None, profile: str | None,
-         scene: Scene, rate: float) -> int:
+         scene: Scene, rate: float, run: Path | None = None) -> int:
     from common.bus import Bus
+    from common.credentials import run_login
 
     mon = MonitorLog(rec, scene)
     mon.setup()
     period = 1.0 / rate
     try:
-        bus = Bus(SERVICE, ns, profile=profile, connect=connect, fault_layer=False)  # an observer
+        login = run_login(run)  # a secure run: the secure profile, logged in as the monitor
+        bus = Bus(SERVICE, ns, profile=login.pop("profile", profile), connect=connect, fault_layer=False, **login)
     except (ValueError, FileNotFoundError) as e:  # a malformed endpoint, namespace or profile
         return _bad_input(str(e))
     with bus:

@@ -75,6 +75,8 @@ STACKS = [(name, edit(STACK, (old, new)), f"process[{process_index(STACK, old)}]
 STACKS.append(("negative_readiness_timeout", edit(STACK, ("readiness_timeout = 60.0", "readiness_timeout = -1.0")),
                "readiness_timeout"))
 STACKS.append(("negative_cpu_latency", edit(STACK, ("cpu_latency_us = 0", "cpu_latency_us = -5")), "cpu_latency_us"))
+STACKS.append(("unknown_security", edit(STACK, ("cpu_latency_us = 0", 'cpu_latency_us = 0\nsecurity = "tls-ish"')),
+               "security"))
 STACKS.append(("cpu_latency_as_text", edit(STACK, ("cpu_latency_us = 0", 'cpu_latency_us = "low"')),
                "cpu_latency_us"))
 FAULT_FILES = [

@@ -1,0 +1,3 @@
+from common.node import run
+
+run("services.router.node", "router")
