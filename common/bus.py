@@ -76,11 +76,13 @@ from common.env import (
     ENV_CONNECT,
     ENV_CREDENTIALS,
     ENV_FAULTS,
+    ENV_KEYS,
     ENV_LISTEN,
     ENV_MODE,
     ENV_RUN_DIR,
     ENV_SEED,
 )
+from common.keys import client_tls
 from common.messages import FaultPolicyMsg, Message, MessageError, decode, encode, type_for_key
 from common.presence import AliveWatch
 from common.receive import MAX_TICKS_AHEAD, NodeFaults, TickGuard
@@ -336,11 +338,13 @@ class Bus:
     def __init__(self, service: str, ns: str, *, profile: str | os.PathLike | None = None,
                  connect: Iterable[str] | None = None, listen: Iterable[str] | None = None,
                  mode: str | None = None, fault_layer: bool = True, identity: str | None = None,
-                 credentials: str | os.PathLike | None = None):
+                 credentials: str | os.PathLike | None = None, keys: str | os.PathLike | None = None):
         """mode: lockstep|realtime (default FLEXFORM_MODE; unset = the clock decides, see now()).
         fault_layer=False: no faults at all, no admin/faults subscription (observers).
         credentials (default FLEXFORM_CREDENTIALS): a secure run's credentials file; the session
-        logs in to the router as ``identity`` (default the service) with its password there."""
+        logs in to the router as ``identity`` (default the service) with its password there.
+        keys (default FLEXFORM_KEYS): an mTLS run's key folder; the session presents
+        ``identity``'s certificate (common.keys)."""
         self.service = validate_service(service)
         self.topics = Topics(ns)
         self.ns = ns
@@ -383,10 +387,14 @@ class Bus:
             if eps is not None:
                 conf.insert_json5(f"{name}/endpoints", msgspec.json.encode(eps).decode())
         creds = credentials or os.environ.get(ENV_CREDENTIALS)
+        folder = keys or os.environ.get(ENV_KEYS)
+        who = validate_service(identity or service)
         if creds:  # CredentialsError (a ValueError) names the file: unreadable, shared, no line for us
-            who = validate_service(identity or service)
             login = {"user": who, "password": read_password(creds, who)}
             conf.insert_json5("transport/auth/usrpwd", msgspec.json.encode(login).decode())
+        if folder:
+            conf.insert_json5("transport/link/tls", msgspec.json.encode(client_tls(folder, who)).decode())
+        creds = creds or folder
         set_runtime()  # before Zenoh starts its thread pools (at the process's first open)
         try:
             self.session = zenoh.open(conf)

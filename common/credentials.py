@@ -56,8 +56,18 @@ def read_password(path: Path, identity: str) -> str:
 
 
 def run_login(run_dir: Path | None) -> dict:
-    """How a tool joining a run logs in: the secure profile and the run's credentials file if
-    the run has one, else nothing (Bus keyword arguments)."""
-    if run_dir is None or not (Path(run_dir) / FILE_NAME).exists():
-        return {}
-    return {"profile": "secure", "credentials": Path(run_dir) / FILE_NAME}
+    """How a tool joining a run logs in (Bus keyword arguments): for a secure run (its
+    stack.json says so) the secure profile, the router's endpoint and the run's credentials
+    file or key folder; for any other run nothing."""
+    import json
+
+    try:
+        info = json.loads((Path(run_dir) / "stack.json").read_text()) if run_dir is not None else {}
+    except (OSError, ValueError):
+        info = {}
+    security = info.get("security", "none")
+    if security == "usrpwd":
+        return {"profile": "secure", "connect": [info["connect"]], "credentials": Path(run_dir) / FILE_NAME}
+    if security == "mtls":
+        return {"profile": "secure", "connect": [info["connect"]], "keys": info["keys"]}
+    return {}

@@ -13,4 +13,5 @@ ENV_FAULTS = "FLEXFORM_FAULTS"  # a faults TOML every node's fault layer starts 
 ENV_STACK_FILE = "FLEXFORM_STACK_FILE"  # the stack file of the run (the recorder's metadata)
 ENV_RT_PRIORITY = "FLEXFORM_RT_PRIORITY"  # 1..99: the node runs under SCHED_RR (the stack's rt_priority)
 ENV_CREDENTIALS = "FLEXFORM_CREDENTIALS"  # a secure run's credentials file (common.credentials)
+ENV_KEYS = "FLEXFORM_KEYS"  # an mTLS run's key folder (common.keys)
 ENV_CPROFILE = "FLEXFORM_PROFILE"  # a folder: each node writes <service>-<pid>.prof there (cProfile)

@@ -14,8 +14,9 @@ STACK_DIR = Path(__file__).resolve().parent / "stacks"
 
 RESTART_POLICIES = ("never", "on-failure", "always")
 # "none": a peer mesh on loopback, no access control; "usrpwd": a router with access control,
-# every process its client with its own login (docs/security.md)
-SECURITY = ("none", "usrpwd")
+# every process its client with its own login; "mtls": the same with a certificate per
+# identity from the key folder `keys` (flexform keys init; docs/security.md)
+SECURITY = ("none", "usrpwd", "mtls")
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,7 @@ class Stack:
     stall_timeout_s: float = 60.0  # wall s without a new tick before a started run counts as failed
     cpu_latency_us: int | None = None  # a PM QoS request held during the run (common.sched.CpuLatency)
     security: str = "none"  # one of SECURITY
+    keys: str | None = None  # mtls: the key folder (relative paths: to the stack file's folder)
 
 
 def resolve_stack_path(name_or_path: str | Path) -> Path | None:
@@ -84,6 +86,13 @@ def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
                                     or not 0 <= cpu_latency <= 2_000_000_000):
         raise r.fail("cpu_latency_us", f"expected an integer number of microseconds >= 0, got {cpu_latency!r}")
     security = r.choice("security", SECURITY, "none")
+    keys = r.get("keys", None)
+    if keys is not None and (not isinstance(keys, str) or not keys):
+        raise r.fail("keys", f"expected the path of a key folder (flexform keys init DIR), got {keys!r}")
+    if security == "mtls" and keys is None:
+        raise r.fail("keys", 'security = "mtls" needs keys = "DIR" (make them with `flexform keys init DIR`)')
+    if keys is not None:
+        keys = str((Path(source).parent / keys).resolve())
     procs = r.get("process")
     if not isinstance(procs, list) or not procs:
         raise r.fail("process", "expected at least one [[process]] table")
@@ -122,5 +131,5 @@ def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
         raise r.fail("process", "expected a [[process]] named \"world\" (the plant and the clock)")
     return Stack(name=name, source=source, scenario=sc, processes=tuple(specs), zenoh_profile=profile,
                  readiness_timeout=ready, hold_reached_s=hold, stall_timeout_s=stall,
-                 cpu_latency_us=cpu_latency, security=security)
+                 cpu_latency_us=cpu_latency, security=security, keys=keys)
 

@@ -28,6 +28,7 @@ from common.env import (
     ENV_CONNECT,
     ENV_CREDENTIALS,
     ENV_FAULTS,
+    ENV_KEYS,
     ENV_MODE,
     ENV_RT_PRIORITY,
     ENV_RUN_DIR,
@@ -38,6 +39,7 @@ from common.env import (
 from common.messages import Event
 from common.scenario import Scenario
 from common.sched import CpuLatency, set_rt_priority
+from common.toml_fields import ConfigError
 from common.topics import CONTROLLER, RECORDER, ROUTER, SUPERVISOR, WORLD, robot_service
 from common.verdict import run_exit_code
 from deploy.graph import check_stack, consumers, ports_of
@@ -144,8 +146,10 @@ class Supervisor:
             self.env.setdefault(var, "1")  # threads only spin and steal CPU from the other nodes
         self.env.pop(ENV_FAULTS, None)  # only --faults decides, never a stray environment
         self.env.pop(ENV_CREDENTIALS, None)
+        self.env.pop(ENV_KEYS, None)
         if self.secure:
-            self.env[ENV_CREDENTIALS] = str(self.credentials)
+            self.env.update(self.logins)
+            self.env[ENV_CONNECT] = self.endpoint
         self.env.pop(ENV_RT_PRIORITY, None)  # only the stack file's rt_priority decides
         if faults is not None:
             self.env[ENV_FAULTS] = str(Path(faults).resolve())
@@ -157,17 +161,31 @@ class Supervisor:
         """A secure run: the credentials of every identity (common.credentials) and the router's
         configuration (listen, logins, the ACL of this stack: common.acl), both in the run
         folder; the router is started first and stopped last (run)."""
+        from common import keys
         from common.acl import ADMIN, MONITOR, access_control, grants
-        from common.credentials import FILE_NAME, write_credentials
+        from common.credentials import FILE_NAME, CredentialsError, write_credentials
 
         ports = [p for p in (ports_of(sp.module) for sp in self.stack.processes) if p is not None]
         table = grants(self.ns, ports, self.sc.n, extra=(SUPERVISOR, ADMIN, MONITOR, *observers))
         identities = sorted({g.identity for g in table})
-        self.credentials = write_credentials(self.run_dir / FILE_NAME, identities)
-        conf = {"mode": "router", "listen": {"endpoints": [f"tcp/{self.host}:{self.port}"]},
+        if self.stack.security == "mtls":
+            try:  # before anything starts: a missing, foreign, expired or shared key is a bad config
+                keys.check(Path(self.stack.keys), [ROUTER, *identities])
+            except CredentialsError as e:
+                raise ConfigError(self.stack.source, "keys", str(e)) from None
+            self.endpoint = f"tls/{self.host}:{self.port}"
+            self.logins = {ENV_KEYS: self.stack.keys}
+            transport = {"link": {"tls": keys.router_tls(self.stack.keys)}}
+            by = "cert_common_names"
+        else:
+            self.endpoint = f"tcp/{self.host}:{self.port}"
+            self.credentials = write_credentials(self.run_dir / FILE_NAME, identities)
+            self.logins = {ENV_CREDENTIALS: str(self.credentials)}
+            transport = {"auth": {"usrpwd": {"dictionary_file": str(self.credentials.resolve())}}}
+            by = "usernames"
+        conf = {"mode": "router", "listen": {"endpoints": [self.endpoint]},
                 "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-                "transport": {"auth": {"usrpwd": {"dictionary_file": str(self.credentials.resolve())}}},
-                "access_control": access_control(self.ns, table, by="usernames")}
+                "transport": transport, "access_control": access_control(self.ns, table, by=by)}
         path = self.run_dir / "router.json"
         path.write_text(json.dumps(conf, indent=1) + "\n")
         spec = ProcessSpec(name=ROUTER, module="services.router", restart="on-failure", max_restarts=5, wait=False)
@@ -212,7 +230,8 @@ class Supervisor:
             # no fault layer: the supervisor keeps the books from what was really sent. A secure
             # run: a client of the router; otherwise the rendezvous the peers meet through.
             endpoint = f"tcp/{self.host}:{self.port}"
-            links = dict(profile="secure", connect=[endpoint], listen=[], credentials=self.credentials) \
+            links = dict(profile="secure", connect=[self.endpoint], listen=[],
+                         credentials=self.logins.get(ENV_CREDENTIALS), keys=self.logins.get(ENV_KEYS)) \
                 if self.secure else dict(profile=self.stack.zenoh_profile, listen=[endpoint], connect=[])
             with Bus(SUPERVISOR, self.ns, fault_layer=False, **links) as bus:
                 T = bus.topics
@@ -227,9 +246,11 @@ class Supervisor:
                          f"cpu_latency={self.cpu_latency.state!r}")
                 # how other tools join this run: flexform monitor/faults --run DIR read it
                 (self.run_dir / "stack.json").write_text(json.dumps({
-                    "ns": self.ns, "connect": f"tcp/{self.host}:{self.port}", "port": self.port,
+                    "ns": self.ns, "connect": self.endpoint if self.secure else f"tcp/{self.host}:{self.port}",
+                    "port": self.port,
                     "supervisor_pid": os.getpid(), "mode": "realtime" if self.realtime else "lockstep",
-                    "scenario": self.sc.name, "stack": self.stack.name, "security": self.stack.security},
+                    "scenario": self.sc.name, "stack": self.stack.name, "security": self.stack.security,
+                    "keys": self.stack.keys if self.stack.security == "mtls" else None},
                     indent=2) + "\n")
                 if not self._start_all(alive):
                     return self._finish(book, wall0, EXIT_SERVICE_FAILED)

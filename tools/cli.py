@@ -88,6 +88,10 @@ def cmd_up(args: argparse.Namespace) -> int:
     if args.monitor and not any(sp.name == "monitor" for sp in procs):
         procs.append(ProcessSpec(name="monitor", module="tools.monitor", args=("--spawn",), restart="never",
                                  wait=False))
+    if args.keys and args.secure:
+        raise ConfigError(stack.source, "--keys", "give --secure (passwords) or --keys DIR (mTLS), not both")
+    if args.keys:
+        stack = replace(stack, security="mtls", keys=str(Path(args.keys).resolve()))
     stack = replace(stack, processes=tuple(procs), security="usrpwd" if args.secure else stack.security)
     only = None
     if args.only:
@@ -112,6 +116,25 @@ def cmd_up(args: argparse.Namespace) -> int:
     print(summary_table(s))
     print(f"run folder: {out}  (summary.json, logs/)")
     return run_exit_code(s)  # the same rule as `flexform sim`, from what summary.json says
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    from common.acl import ADMIN, MONITOR, grants
+    from common.keys import init
+    from common.topics import ROUTER, SUPERVISOR
+    from deploy.graph import ports_of
+    from deploy.stack import STACK_DIR, load_stack, resolve_stack_path
+
+    path = resolve_stack_path(args.stack)
+    if path is None:
+        raise ConfigError(str(STACK_DIR / f"{args.stack}.toml"), "--stack", "no such stack file")
+    stack = load_stack(path)
+    ports = [p for p in (ports_of(sp.module) for sp in stack.processes) if p is not None]
+    who = sorted({g.identity for g in grants("keys", ports, args.robots, extra=(SUPERVISOR, ADMIN, MONITOR))})
+    made = init(Path(args.folder), [ROUTER, *who], days=args.days)
+    print(f"flexform keys: a CA and {len(made)} certificates (CN = identity, valid {args.days} days) in "
+          f"{args.folder}: {', '.join(p.stem for p in made)}")
+    return 0
 
 
 def cmd_graph(args: argparse.Namespace) -> int:
@@ -150,6 +173,17 @@ def nonnegative(what: str):
         return value
 
     return parse
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number >= 1")
+    return value
 
 
 load_limit = nonnegative("a load average")  # --wait-idle's LOAD
@@ -209,6 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--secure", action="store_true",
                    help="a router with access control, every service its client with its own login "
                         "(the stack file's security = \"usrpwd\"; docs/security.md)")
+    u.add_argument("--keys", metavar="DIR", help="like --secure, with mTLS: each service presents its "
+                                                 "certificate from DIR (flexform keys init DIR)")
     u.add_argument("--no-record", action="store_true", help="do not run the MCAP recorder")
     u.add_argument("--monitor", action="store_true", help="also run the Rerun monitor (flexform monitor --spawn)")
     u.add_argument("--only", metavar="S,..", help="start only these services (others are brought up elsewhere)")
@@ -223,6 +259,18 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("stack", nargs="?", default="default", help="a stack in deploy/stacks or a .toml path")
     g.add_argument("--mermaid", action="store_true", help="a Mermaid flowchart instead of text")
     g.set_defaults(func=cmd_graph)
+
+    k = sub.add_parser("keys", help="mTLS keys for secure runs: a CA and a certificate per identity",
+                       description="Make a CA (kept if DIR has one) and a key and certificate per identity "
+                                   "of a stack (CN = the identity) in DIR, for security = \"mtls\" "
+                                   "(docs/security.md). Private keys: mode 0600.")
+    k_sub = k.add_subparsers(dest="keys_command", required=True)
+    ki = k_sub.add_parser("init", help="make the keys")
+    ki.add_argument("folder", metavar="DIR")
+    ki.add_argument("--stack", default="default", help="whose identities (default: the default stack)")
+    ki.add_argument("--robots", type=positive_int, default=8, help="drivers driver-0 .. driver-<N-1> (default 8)")
+    ki.add_argument("--days", type=positive_int, default=365, help="validity (default 365)")
+    ki.set_defaults(func=cmd_keys)
 
     b = sub.add_parser("bench", help="benchmarks, printed and written as JSON")
     b.add_argument("what", choices=("controller", "stack"), help="which benchmark")

@@ -88,8 +88,9 @@ def send(args: argparse.Namespace) -> int:
     from common.credentials import run_login
 
     # a secure run: logged in as admin, the one identity that may change the fault policy
-    with Bus(f"faults-cli-{os.getpid()}", ns, connect=connect, fault_layer=False, identity=ADMIN,
-             **run_login(run)) as bus:
+    login = run_login(run)
+    with Bus(f"faults-cli-{os.getpid()}", ns, connect=login.pop("connect", connect), fault_layer=False,
+             identity=ADMIN, **login) as bus:
         try:
             return _send(bus, msg, run, ns, connect)
         finally:

@@ -230,7 +230,8 @@ def live(rec: rr.RecordingStream, ns: str, connect: list[str] | None, profile: s
     period = 1.0 / rate
     try:
         login = run_login(run)  # a secure run: the secure profile, logged in as the monitor
-        bus = Bus(SERVICE, ns, profile=login.pop("profile", profile), connect=connect, fault_layer=False, **login)
+        bus = Bus(SERVICE, ns, profile=login.pop("profile", profile), connect=login.pop("connect", connect),
+                  fault_layer=False, **login)
     except (ValueError, FileNotFoundError) as e:  # a malformed endpoint, namespace or profile
         return _bad_input(str(e))
     with bus:

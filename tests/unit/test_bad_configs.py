@@ -77,6 +77,8 @@ STACKS.append(("negative_readiness_timeout", edit(STACK, ("readiness_timeout = 6
 STACKS.append(("negative_cpu_latency", edit(STACK, ("cpu_latency_us = 0", "cpu_latency_us = -5")), "cpu_latency_us"))
 STACKS.append(("unknown_security", edit(STACK, ("cpu_latency_us = 0", 'cpu_latency_us = 0\nsecurity = "tls-ish"')),
                "security"))
+STACKS.append(("mtls_without_keys", edit(STACK, ("cpu_latency_us = 0", 'cpu_latency_us = 0\nsecurity = "mtls"')),
+               "keys"))
 STACKS.append(("cpu_latency_as_text", edit(STACK, ("cpu_latency_us = 0", 'cpu_latency_us = "low"')),
                "cpu_latency_us"))
 FAULT_FILES = [
@@ -120,6 +122,10 @@ def cases(tmp_path: Path):
         ns = f"t-bad-{uuid.uuid4().hex[:8]}"
         out.append((f"faults:{name}", ["up", "paper-s1", "--faults", str(path), "--ns", ns,
                                        "--out", str(tmp_path / f"up-{name}")], path, field, ns))
+    ns = f"t-bad-{uuid.uuid4().hex[:8]}"
+    out.append(("up:keys_folder_without_keys", ["up", "paper-s1", "--keys", str(tmp_path / "no-keys"), "--ns", ns,
+                                                "--out", str(tmp_path / "up-no-keys")],
+                REPO / "deploy" / "stacks" / "default.toml", "keys", ns))
     return out
 
 
