@@ -177,6 +177,10 @@ class Topics:
     def faults(self) -> str:
         return self._k("admin/faults")
 
+    def recorder_received(self) -> str:
+        """The recorder's queryable: how many messages it has taken (a replay's end-of-stream check)."""
+        return self._k("recorder/received")
+
     def hello(self, service: str | None = None) -> str:
         """The start-up handshake's key of one service (common.bus.Bus.hello), or ``*`` for all:
         outside flexform/<ns>/, so that no observer of the namespace (the recorder's **) matches it."""

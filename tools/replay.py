@@ -21,7 +21,7 @@ import sys
 import time
 
 from common.env import ENV_CONNECT
-from common.topics import ROOT
+from common.topics import RECORDER, ROOT
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_READY = 0, 2, 3
 
@@ -57,6 +57,24 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _wait_recorded(bus, sent: int, timeout: float) -> bool:
+    """Keep the session open until the recorder says it has taken ``sent`` messages: closing it
+    earlier drops what is still queued (a fixed 0.5 s linger lost the last two sheets of a
+    replay under a busy machine: the recorder runs niced and drains slowly). False at timeout."""
+    key = bus.topics.recorder_received()
+    deadline = time.monotonic() + timeout
+    got = -1
+    while time.monotonic() < deadline and not bus.stopping:
+        for reply in bus.session.get(key, timeout=1.0):
+            if reply.ok is not None:
+                got = max(got, int(reply.ok.payload.to_bytes()))
+        if got >= sent:
+            return True
+        time.sleep(0.05)
+    sys.stderr.write(f"flexform replay: the recorder took {got} of {sent} messages within {timeout:g} s\n")
+    return False
 
 
 def _wait_for_listeners(bus, pubs: dict, args: argparse.Namespace) -> bool:
@@ -141,7 +159,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
                     time.sleep(wait)
                 pubs[r.topic].put(r.data)
                 sent += 1
-            time.sleep(args.linger)  # let the last batches leave before the session closes
+            if args.wait_for and RECORDER in args.wait_for.split(","):
+                _wait_recorded(bus, sent, args.wait_timeout)
+            else:
+                time.sleep(args.linger)  # let the last batches leave before the session closes
         finally:
             for pub in pubs.values():
                 pub.undeclare()
@@ -170,7 +191,9 @@ def register(subparsers) -> None:
                    help="comma-separated services to wait for before playing (default: any subscriber)")
     r.add_argument("--no-wait", action="store_true", help="start at once, subscribers or not")
     r.add_argument("--wait-timeout", type=float, default=60.0, help="seconds to wait for them (default 60)")
-    r.add_argument("--linger", type=float, default=0.5, help="seconds to keep the session open after the last message")
+    r.add_argument("--linger", type=float, default=0.5,
+                   help="seconds to keep the session open after the last message (with --wait-for recorder: until "
+                        "the recorder has taken every message, up to --wait-timeout)")
     r.set_defaults(func=cmd_replay)
 
 
