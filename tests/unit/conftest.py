@@ -28,3 +28,18 @@ def make_scenario(**over):
 @pytest.fixture
 def scenario_factory():
     return make_scenario
+
+
+@pytest.fixture
+def almost_solved(monkeypatch):
+    """cvxpy-param's Clarabel answers "almost solved" (a wrong x) wherever it solved: what it
+    does with such an answer is then what a test sees."""
+    from services.controller import qp_param
+
+    real = qp_param._Solver.solve
+
+    def almost(self):
+        status, x = real(self)
+        return ("optimal_inaccurate", None if x is None else x + 0.1) if status == "optimal" else (status, x)
+
+    monkeypatch.setattr(qp_param._Solver, "solve", almost)

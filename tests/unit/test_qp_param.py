@@ -164,18 +164,11 @@ def test_check_mode_catches_a_wrong_map(monkeypatch):
     assert ctrl.qp.check.max_du > 1e-3 or ctrl.qp.check.status_mismatches > 0, ctrl.qp.check
 
 
-def test_an_almost_solved_qp_goes_to_prob_solve(monkeypatch):
+def test_an_almost_solved_qp_goes_to_prob_solve(almost_solved):
     """Clarabel's AlmostSolved (reduced tolerances only) is not taken as the answer: the
     same parameters go to CVXPY's prob.solve, whose u matches DAQP."""
     sc = load_scenario("paper-s2")
     new, ref = Controller(sc, backend="cvxpy-param"), Controller(sc, backend="daqp")
-    real = qp_param._Solver.solve
-
-    def almost(self):
-        status, x = real(self)
-        return ("optimal_inaccurate", None if x is None else x + 0.1) if status == "optimal" else (status, x)
-
-    monkeypatch.setattr(qp_param._Solver, "solve", almost)
     tr = run_sim(sc.replace(t_max=1.0), backend="daqp").trajectory
     for k in range(0, len(tr["t"]), 5):
         args = (tr["P"][k], tr["Pdot"][k], tr["U_f"][k], true_obstacles(sc, tr["t"][k]))

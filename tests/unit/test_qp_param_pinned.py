@@ -164,18 +164,11 @@ def test_uncontrolled_rollouts_with_cvxpy_param(case, T):
         assert d.min() >= unc.D_MIN - 5e-4, d.min()
 
 
-def test_an_almost_solved_pinned_qp_goes_to_prob_solve_with_lo_eq_hi(monkeypatch):
+def test_an_almost_solved_pinned_qp_goes_to_prob_solve_with_lo_eq_hi(almost_solved):
     """The AlmostSolved path hands prob.solve the QP's own bounds (lo = hi), not the wide
     box the compiled map gets (with which the pinned robot would be a free variable)."""
     sc = load_scenario("paper-s2")
     new, ref = Controller(sc, backend="cvxpy-param"), Controller(sc, backend="daqp")
-    real = qp_param._Solver.solve
-
-    def almost(self):
-        status, x = real(self)
-        return ("optimal_inaccurate", None if x is None else x + 0.1) if status == "optimal" else (status, x)
-
-    monkeypatch.setattr(qp_param._Solver, "solve", almost)
     rng = np.random.default_rng(8)
     resolved = 0
     for k in range(40):
