@@ -332,6 +332,27 @@ class Subscription:
         self._sub.undeclare()
 
 
+class Answerer:
+    """A queryable whose queries wait in a channel until the node's loop answers them
+    (``answer``): no Zenoh call on Zenoh's thread."""
+
+    def __init__(self, session, key: str):
+        self.key = key
+        self._queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(64))
+
+    def answer(self, payload: bytes) -> int:
+        """Reply ``payload`` to every query waiting; returns how many."""
+        n = 0
+        while (query := self._queryable.try_recv()) is not None:
+            query.reply(self.key, payload)
+            query.drop()  # the final reply: the asker's get() ends here
+            n += 1
+        return n
+
+    def undeclare(self) -> None:
+        self._queryable.undeclare()
+
+
 class Bus:
     """The process's Zenoh session for one service in one namespace."""
 
@@ -374,6 +395,7 @@ class Bus:
         self._alarm: Alarm | None = None
         self._watches: list[AliveWatch] = []
         self._pubs: list[Publisher] = []
+        self._answerers: list[Answerer] = []
         self._token = None
         self._hello = None  # the handshake subscriber (hello)
         self._hello_pubs: list = []  # and publishers (wait_heard_by)
@@ -394,12 +416,12 @@ class Bus:
             conf.insert_json5("transport/auth/usrpwd", msgspec.json.encode(login).decode())
         if folder:
             conf.insert_json5("transport/link/tls", msgspec.json.encode(client_tls(folder, who)).decode())
-        creds = creds or folder
+        login = creds or folder  # for the refusal's message below
         set_runtime()  # before Zenoh starts its thread pools (at the process's first open)
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as e:
-            if not creds:
+            if not login:
                 raise
             # a client refused at the handshake (wrong password, no router): say who and where
             raise ConnectionRefusedError(f"{service}: cannot log in to the router at "
@@ -416,6 +438,12 @@ class Bus:
         pub = Publisher(self, self._own(key), msg_type, reliable)
         self._pubs.append(pub)
         return pub
+
+    def answerer(self, key: str) -> Answerer:
+        """A queryable on ``key``, answered from the loop (``Answerer.answer``); closed with the bus."""
+        a = Answerer(self.session, self._own(key))
+        self._answerers.append(a)
+        return a
 
     def published(self) -> dict[str, int]:
         """Messages put per key by this process (every publisher it declared)."""
@@ -706,8 +734,8 @@ class Bus:
                 write_ledger(run_dir, self.service, self.published())
             except OSError as e:  # the run's account will say this process's counts are unknown
                 log.warning("service=%s event=ledger_failed error=%s", self.service, e)
-        for obj in [*self._subs, self._admin, *self._watches, *self._pubs, self._hello, *self._hello_pubs,
-                    self._token]:
+        for obj in [*self._subs, self._admin, *self._watches, *self._pubs, *self._answerers, self._hello,
+                    *self._hello_pubs, self._token]:
             try:
                 if obj is not None:
                     obj.undeclare()

@@ -8,6 +8,7 @@ file that others may read is refused: whoever can read it can be any process of 
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
 import stat
@@ -59,8 +60,6 @@ def run_login(run_dir: Path | None) -> dict:
     """How a tool joining a run logs in (Bus keyword arguments): for a secure run (its
     stack.json says so) the secure profile, the router's endpoint and the run's credentials
     file or key folder; for any other run nothing."""
-    import json
-
     try:
         info = json.loads((Path(run_dir) / "stack.json").read_text()) if run_dir is not None else {}
     except (OSError, ValueError):

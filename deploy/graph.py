@@ -69,3 +69,13 @@ def check_stack(stack: Stack) -> None:
     if problems:
         process, _, what = problems[0]
         raise ConfigError(stack.source, f"process {process!r}", what)
+
+
+def stack_grants(stack: Stack, ns: str, n: int, observers: tuple[str, ...] = ()) -> list:
+    """The access-control table of a stack (common.acl.grants): its processes' ports, and the
+    identities outside them (the supervisor, admin, the monitor, ``observers``)."""
+    from common.acl import ADMIN, MONITOR, grants
+    from common.topics import SUPERVISOR
+
+    ports = [p for p in (ports_of(sp.module) for sp in stack.processes) if p is not None]
+    return grants(ns, ports, n, extra=(SUPERVISOR, ADMIN, MONITOR, *observers))

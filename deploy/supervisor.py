@@ -42,7 +42,7 @@ from common.sched import CpuLatency, set_rt_priority
 from common.toml_fields import ConfigError
 from common.topics import CONTROLLER, RECORDER, ROUTER, SUPERVISOR, WORLD, robot_service
 from common.verdict import run_exit_code
-from deploy.graph import check_stack, consumers, ports_of
+from deploy.graph import check_stack, consumers, stack_grants
 from deploy.run_summary import Books, RunRecord, read_stats
 from deploy.stack import ProcessSpec, Stack
 
@@ -167,11 +167,10 @@ class Supervisor:
         configuration (listen, logins, the ACL of this stack: common.acl), both in the run
         folder; the router is started first and stopped last (run)."""
         from common import keys
-        from common.acl import ADMIN, MONITOR, access_control, grants
+        from common.acl import access_control
         from common.credentials import FILE_NAME, CredentialsError, write_credentials
 
-        ports = [p for p in (ports_of(sp.module) for sp in self.stack.processes) if p is not None]
-        table = grants(self.ns, ports, self.sc.n, extra=(SUPERVISOR, ADMIN, MONITOR, *observers))
+        table = stack_grants(self.stack, self.ns, self.sc.n, observers)
         identities = sorted({g.identity for g in table})
         if self.stack.security == "mtls":
             try:  # before anything starts: a missing, foreign, expired or shared key is a bad config
@@ -184,9 +183,9 @@ class Supervisor:
             by = "cert_common_names"
         else:
             self.endpoint = f"tcp/{self.host}:{self.port}"
-            self.credentials = write_credentials(self.run_dir / FILE_NAME, identities)
-            self.logins = {ENV_CREDENTIALS: str(self.credentials)}
-            transport = {"auth": {"usrpwd": {"dictionary_file": str(self.credentials.resolve())}}}
+            credentials = write_credentials(self.run_dir / FILE_NAME, identities)
+            self.logins = {ENV_CREDENTIALS: str(credentials)}
+            transport = {"auth": {"usrpwd": {"dictionary_file": str(credentials.resolve())}}}
             by = "usernames"
         conf = {"mode": "router", "listen": {"endpoints": [self.endpoint]},
                 "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},

@@ -127,18 +127,15 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
-    from common.acl import ADMIN, MONITOR, grants
     from common.keys import init
-    from common.topics import ROUTER, SUPERVISOR
-    from deploy.graph import ports_of
+    from common.topics import ROUTER
+    from deploy.graph import stack_grants
     from deploy.stack import STACK_DIR, load_stack, resolve_stack_path
 
     path = resolve_stack_path(args.stack)
     if path is None:
         raise ConfigError(str(STACK_DIR / f"{args.stack}.toml"), "--stack", "no such stack file")
-    stack = load_stack(path)
-    ports = [p for p in (ports_of(sp.module) for sp in stack.processes) if p is not None]
-    who = sorted({g.identity for g in grants("keys", ports, args.robots, extra=(SUPERVISOR, ADMIN, MONITOR))})
+    who = sorted({g.identity for g in stack_grants(load_stack(path), "keys", args.robots)})
     made = init(Path(args.folder), [ROUTER, *who], days=args.days)
     print(f"flexform keys: a CA and {len(made)} certificates (CN = identity, valid {args.days} days) in "
           f"{args.folder}: {', '.join(p.stem for p in made)}")

@@ -28,6 +28,7 @@ import sys
 import time
 from pathlib import Path
 
+from common.credentials import CredentialsError
 from common.env import ENV_CONNECT
 from common.faults import FaultPolicy, check_key, make_policy, parse_assignments
 from common.toml_fields import ConfigError
@@ -61,7 +62,7 @@ def main(args: argparse.Namespace) -> int:
         if args.faults_command == "show":
             return show(_run_dir(args.run, required=True))
         return send(args)
-    except ConfigError as e:
+    except (ConfigError, CredentialsError, ConnectionRefusedError) as e:  # a secure run: an unusable login
         sys.stderr.write(f"flexform faults: error: {e}\n")
         return EXIT_BAD_INPUT
 

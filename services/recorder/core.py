@@ -160,6 +160,11 @@ class RecorderCore:
         self.written += 1
         return True
 
+    @property
+    def taken(self) -> int:
+        """Payloads handed to ``add``: written or rejected (what a replay counts as delivered)."""
+        return self.written + sum(self.rejected.values())
+
     def flush(self) -> None:
         """Close the chunk in progress and hand every byte to the OS (survives a kill -9)."""
         self.writer.flush()

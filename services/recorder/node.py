@@ -16,8 +16,6 @@ import time
 from collections import deque
 from pathlib import Path
 
-import zenoh
-
 from common.bus import Bus
 from common.dataflow import In, Ports
 from common.env import ENV_RUN_DIR
@@ -73,10 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     queue_lag = Histogram(bin_ms=0.5, top_ms=10_000.0)  # arrival -> written, ms
     most_queued = 0
 
-    taken = 0  # messages drained into the recording (answered to recorder/received queries)
-
     def drain() -> int:
-        nonlocal most_queued, taken
+        nonlocal most_queued
         most_queued = max(most_queued, len(inbox))
         n, now = 0, time.time_ns()
         while inbox:
@@ -84,7 +80,6 @@ def main(argv: list[str] | None = None) -> int:
             core.add(key, data, t_ns)
             queue_lag.add((now - t_ns) * 1e-6)
             n += 1
-        taken += n
         return n
 
     def stats_data() -> dict:
@@ -95,8 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     with Bus(SERVICE, args.ns) as bus:
         bus.install_signal_handlers()
         sub = bus.session.declare_subscriber(bus.topics.all(), callback(on_sample))
-        # answered from this loop, not from Zenoh's thread (no Zenoh call in a callback)
-        counter = bus.session.declare_queryable(bus.topics.recorder_received(), zenoh.handlers.FifoChannel(64))
+        received = bus.answerer(bus.topics.recorder_received())  # how much it has taken (replay --wait-for)
         try:
             bus.hello()  # after the subscription: a publisher matching it reaches the recording
             bus.announce()  # "alive" implies "listening"
@@ -106,9 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             while not bus.stopping:
                 bus.recv(timeout=POLL_S)  # the bus holds no subscription: a stop-aware sleep
                 drain()
-                while (query := counter.try_recv()) is not None:
-                    query.reply(bus.topics.recorder_received(), str(taken).encode())
-                    query.drop()
+                received.answer(str(core.taken).encode())
                 if time.monotonic() >= next_flush:
                     core.flush()
                     next_flush = time.monotonic() + args.flush
@@ -117,7 +109,6 @@ def main(argv: list[str] | None = None) -> int:
                     stats.write(stats_data)
         finally:
             sub.undeclare()  # before the session closes (else the interpreter hangs at exit)
-            counter.undeclare()
             drain()
             report = core.finish({"stopped_ns": str(time.time_ns())})
             stream.close()

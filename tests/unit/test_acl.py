@@ -81,7 +81,6 @@ def test_a_router_with_the_table_refuses_the_wrong_roles(table, tmp_path):
                  (recorder, T.faults(), "faults")]  # the recorder changing the fault policy
         pubs = [(s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK), key, what)
                 for s, key, what in sends]
-        token = d1.liveliness().declare_token(T.alive("driver-1"))
         rogue_token = tracker.liveliness().declare_token(T.alive("controller"))
         deadline = time.monotonic() + 10
         while not pubs[0][0].matching_status.matching and time.monotonic() < deadline:
@@ -89,15 +88,22 @@ def test_a_router_with_the_table_refuses_the_wrong_roles(table, tmp_path):
         for _ in range(200):
             for pub, _key, _what in pubs:
                 pub.put(b"x")
-        time.sleep(1.0)  # what was let through has arrived by now (BLOCK, loopback)
+        # Each sender's own token, after its messages on the same link: once the router has
+        # passed it, it has judged every message sent before it (no time bound to guess).
+        own = [s.liveliness().declare_token(T.alive(who)) for s, who in ((d1, "driver-1"), (tracker, "tracker"),
+                                                                          (recorder, "recorder"))]
         got: dict[str, int] = {}
-        for sub in subs.values():
-            while (s := sub.try_recv()) is not None:
-                got[str(s.key_expr)] = got.get(str(s.key_expr), 0) + 1
-        seen = set()
-        while (s := tokens.try_recv()) is not None:
-            seen.add(str(s.key_expr))
-        token.undeclare()
+        seen: set[str] = set()
+        while ({T.alive(w) for w in ("driver-1", "tracker", "recorder")} - seen or got.get(T.state(1), 0) < 200) \
+                and time.monotonic() < deadline + 20:
+            for sub in subs.values():
+                while (s := sub.try_recv()) is not None:
+                    got[str(s.key_expr)] = got.get(str(s.key_expr), 0) + 1
+            while (s := tokens.try_recv()) is not None:
+                seen.add(str(s.key_expr))
+            time.sleep(0.01)  # polling the channels, not a wait for time to pass
+        for t in own:
+            t.undeclare()
         rogue_token.undeclare()
         tokens.undeclare()
     finally:
@@ -107,4 +113,4 @@ def test_a_router_with_the_table_refuses_the_wrong_roles(table, tmp_path):
             s.close()
         router.close()
     assert got == {T.state(1): 200}, got  # every rogue message refused, the allowed one all there
-    assert seen == {T.alive("driver-1")}, seen  # a token only under one's own name
+    assert seen == {T.alive(w) for w in ("driver-1", "tracker", "recorder")}, seen  # a token only under one's own name
