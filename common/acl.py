@@ -26,9 +26,9 @@ from dataclasses import dataclass
 from typing import Literal
 
 from common.dataflow import Ports
-from common.topics import ROBOT_TOPICS, SUPERVISOR, Topics
+from common.topics import RECORDER, ROBOT_TOPICS, SUPERVISOR, Topics
 
-Verb = Literal["put", "sub"]
+Verb = Literal["put", "sub", "answer"]  # answer: declare a queryable there
 ADMIN = "admin"  # flexform faults: the fault policy; a new target
 MONITOR = "monitor"
 
@@ -46,6 +46,9 @@ SIDE: dict[str | None, dict[Verb, tuple[str, ...]]] = {
     SUPERVISOR: {"put": ("supervisor_events",), "sub": ("truth", "status", "events")},
     ADMIN: {"put": ("faults", "target")},
     MONITOR: {"sub": ("status", "truth", "sheet", "tracks", "target", "state", "events", "supervisor_events")},
+    # how much it has recorded (flexform replay --wait-for asks; replay has no identity on a
+    # secure run, so no one may ask there: the grant only keeps the declaration from a refusal)
+    RECORDER: {"answer": ("recorder_received",)},
 }
 
 
@@ -99,7 +102,7 @@ def access_control(ns: str, grants_: Iterable[Grant], by: Literal["usernames", "
     T = Topics(ns)
     by_identity: dict[str, dict[Verb, list[str]]] = {}
     for g in grants_:
-        by_identity.setdefault(g.identity, {"put": [], "sub": []})[g.verb].append(g.key)
+        by_identity.setdefault(g.identity, {"put": [], "sub": [], "answer": []})[g.verb].append(g.key)
     # every identity: hear subscriber declarations (see the module docstring), watch presence
     rules = [_rule("hear-subscribers", "egress", ["declare_subscriber"], [T.all(), T.hello()]),
              _rule("watch-presence", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [T.alive()]),
@@ -116,6 +119,9 @@ def access_control(ns: str, grants_: Iterable[Grant], by: Literal["usernames", "
             rules += [_rule(f"{who}:subscribe", "ingress", ["declare_subscriber"], sorted(verbs["sub"])),
                       _rule(f"{who}:receive", "egress", ["put", "delete"], sorted(verbs["sub"]))]
             own += [f"{who}:subscribe", f"{who}:receive"]
+        if verbs["answer"]:
+            rules.append(_rule(f"{who}:answer", "ingress", ["declare_queryable"], sorted(verbs["answer"])))
+            own.append(f"{who}:answer")
         subjects.append({"id": who, by: [who]})
         policies.append({"id": who, "subjects": [who],
                          "rules": ["hear-subscribers", "watch-presence", "see-presence", *own]})

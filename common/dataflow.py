@@ -195,7 +195,7 @@ class Node:
         for key, msg in deliveries:
             port, hop = self._port_of[key]
             if hop is not None:
-                self.hops.add(hop, msg.stamp_ns)
+                self.hops.add(hop, msg.stamp_ns, key)
             out.append((port, msg))
         return out
 

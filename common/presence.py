@@ -23,6 +23,7 @@ class AliveWatch:
         self._prefix, self._on_change, self._wait = prefix, on_change, wait
         self._events: deque[tuple[str, bool]] = deque()
         self._alive: set[str] = set()
+        self.gone: dict[str, int] = {}  # how often each service's token went (a stop, a lost link)
         if "/" in pattern:
             raise ValueError(f"alive pattern {pattern!r} must be one key chunk")
         if pattern != "*" and "$*" not in pattern:
@@ -40,6 +41,8 @@ class AliveWatch:
         changes = []
         while self._events:
             service, present = self._events.popleft()
+            if not present and service in self._alive:
+                self.gone[service] = self.gone.get(service, 0) + 1
             (self._alive.add if present else self._alive.discard)(service)
             changes.append((service, present))
         return changes

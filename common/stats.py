@@ -129,7 +129,9 @@ def _linear(a, q: float) -> float:
 
 
 class Hops:
-    """One-way latencies per hop (receive wall time - the message's stamp_ns), in ms.
+    """One-way latencies per hop (receive wall time - the message's stamp_ns), in ms, and the
+    longest wall time between two arrivals on one key of the hop (``gap_max_ms``: a lost link
+    or a partition shows there).
 
     Every process stamps with the same wall clock on one machine, so these are true
     one-way delays there; across machines they include the clock offset.
@@ -138,15 +140,24 @@ class Hops:
     def __init__(self, keep: int = 20000):
         self.keep = keep
         self.samples: dict[str, Window] = {}
+        self.last_ns: dict[str, int] = {}  # key -> wall time of its last arrival
+        self.gap_ns: dict[str, int] = {}  # hop -> longest gap on one of its keys
 
-    def add(self, hop: str, stamp_ns: int) -> None:
+    def add(self, hop: str, stamp_ns: int, key: str | None = None) -> None:
         w = self.samples.get(hop)
         if w is None:
             w = self.samples[hop] = Window(self.keep)
-        w.append((time.time_ns() - stamp_ns) / 1e6)
+        now = time.time_ns()
+        w.append((now - stamp_ns) / 1e6)
+        if key is not None:
+            last = self.last_ns.get(key)
+            if last is not None and now - last > self.gap_ns.get(hop, 0):
+                self.gap_ns[hop] = now - last
+            self.last_ns[key] = now
 
     def summary(self) -> dict[str, dict]:
-        return {hop: w.percentiles(digits=4) for hop, w in self.samples.items()}
+        return {hop: {**w.percentiles(digits=4), "gap_max_ms": round(self.gap_ns.get(hop, 0) / 1e6, 1)}
+                for hop, w in self.samples.items()}
 
 
 class DigestChain:

@@ -286,8 +286,22 @@ def combine_hops(stats: dict[str, dict]) -> dict:
         for hop, v in (node.get("hops_ms") or {}).items():
             by_hop.setdefault(hop, []).append(v)
     return {hop: {"p50": round(float(np.median([v["p50"] for v in vs])), 4),
-                  "p99": round(max(v["p99"] for v in vs), 4), "n": sum(v["n"] for v in vs)}
+                  "p99": round(max(v["p99"] for v in vs), 4), "n": sum(v["n"] for v in vs),
+                  "gap_max_ms": max(v.get("gap_max_ms", 0.0) for v in vs)}
             for hop, vs in sorted(by_hop.items())}
+
+
+def outage(stats: dict[str, dict], tokens_gone: dict[str, int]) -> dict:
+    """What a lost link or a partition left: the longest gap between two arrivals per hop
+    (any receiver, one key), the ticks the drivers' watchdogs and the world's onboard watchdog
+    braked, and how often each service's liveliness token went and came back during the run
+    (its session lost and opened again; Zenoh keeps a session through a gap shorter than its
+    lease, so a 2 s partition shows as a gap, not as a lost token)."""
+    return {"longest_gap_ms": {hop: v["gap_max_ms"] for hop, v in combine_hops(stats).items()},
+            "driver_braking_ticks": {k: v.get("braking_ticks", 0) for k, v in sorted(stats.items())
+                                     if k.startswith(DRIVER + "-")},
+            "onboard_brake_ticks": stats.get(WORLD, {}).get("absent_robot_ticks", 0),
+            "tokens_lost": dict(sorted(tokens_gone.items()))}
 
 
 def sum_faults(stats: dict[str, dict]) -> dict:

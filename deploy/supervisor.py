@@ -43,7 +43,7 @@ from common.toml_fields import ConfigError
 from common.topics import CONTROLLER, RECORDER, ROUTER, SUPERVISOR, WORLD, robot_service
 from common.verdict import run_exit_code
 from deploy.graph import check_stack, consumers, stack_grants
-from deploy.run_summary import Books, RunRecord, read_stats
+from deploy.run_summary import Books, RunRecord, outage, read_stats
 from deploy.stack import ProcessSpec, Stack
 
 EXIT_OK, EXIT_UNSAFE, EXIT_BAD_INPUT, EXIT_SERVICE_FAILED = 0, 1, 2, 3
@@ -101,15 +101,16 @@ class Supervisor:
                  ns: str, realtime: bool = False, seed: int | None = None, quiet: bool = False,
                  extra_args: dict[str, list[str]] | None = None, faults: Path | None = None,
                  only: set[str] | None = None, port: int | None = None, host: str = "127.0.0.1",
-                 observers: tuple[str, ...] = ()):
+                 observers: tuple[str, ...] = (), join: Path | None = None):
         check_stack(stack)  # before anything starts: every required input has a publisher
         self.stack, self.sc, self.run_dir = stack, scenario, run_dir
         self.ns, self.realtime, self.quiet = ns, realtime, quiet
         self.seed = scenario.seed if seed is None else seed
         self.port = port or free_port()
         self.host = host
+        self.join = join  # up --join: this host's share of the run in that folder (_run_joined)
         (run_dir / "logs").mkdir(parents=True, exist_ok=True)
-        self.log = open(run_dir / "logs" / "supervisor.log", "a", buffering=1)
+        self.log = open(run_dir / "logs" / ("supervisor-join.log" if join else "supervisor.log"), "a", buffering=1)
         common = ["--scenario", scenario_path, "--ns", ns, "--seed", str(self.seed)]
         if realtime:
             common.append("--realtime")
@@ -128,9 +129,11 @@ class Supervisor:
         participants = [n for sp in stack.processes if sp.wait and sp.name != WORLD for n in names(sp)]
         participants += [o for o in observers if o not in participants]
         heard_by[WORLD] = list(dict.fromkeys([*heard_by.get(WORLD, []), *observers]))
+        self.elsewhere: list[str] = []  # --only: the services another host (or a hand) starts
         for spec in stack.processes:
             for i, name in enumerate(names(spec)):
                 if only is not None and spec.name not in only and name not in only:
+                    self.elsewhere.append(name)
                     continue
                 argv = [sys.executable, "-m", spec.module, *common, *spec.args, *extra_args.get(spec.name, [])]
                 if spec.per_robot:
@@ -141,8 +144,15 @@ class Supervisor:
                     argv += ["--wait-for", ",".join(participants), "--ready-timeout", str(stack.readiness_timeout),
                              "--hold", repr(stack.hold_reached_s)]
                 self.children.append(Child(spec, name, argv, run_dir / "logs" / f"{name}.log"))
-        self.secure = stack.security != "none"
-        self.router = self._router(common, observers) if self.secure else None
+        self.secure = stack.security != "none" or join is not None
+        self.router = self._router(common, observers) if self.secure and join is None else None
+        if join is not None:  # the joined run's router, and its credentials or key folder
+            from common.credentials import run_login
+
+            login = run_login(join)
+            self.endpoint = login["connect"][0]
+            self.logins = {ENV_CREDENTIALS: str(Path(login["credentials"]).resolve())} if "credentials" in login \
+                else {ENV_KEYS: stack.keys or login["keys"]}
         self.env = {**os.environ, ENV_CONNECT: f"tcp/{host}:{self.port}",
                     ENV_ZENOH_PROFILE: "secure" if self.secure else stack.zenoh_profile, ENV_RUN_DIR: str(run_dir),
                     ENV_SEED: str(self.seed), ENV_MODE: "realtime" if realtime else "lockstep",
@@ -159,6 +169,7 @@ class Supervisor:
         if faults is not None:
             self.env[ENV_FAULTS] = str(Path(faults).resolve())
         self.interrupted = False
+        self.tokens_gone: dict[str, int] = {}  # summary.json's outage: tokens that went mid-run
         self.failed: str | None = None
         self.events = None  # the supervisor/events publisher while the bus is open
 
@@ -223,6 +234,8 @@ class Supervisor:
     # ------------------------------------------------------------------ run
 
     def run(self) -> int:
+        if self.join is not None:
+            return self._run_joined()
         from common.bus import Bus, write_ledger
         from common.messages import ControllerStatus, Truth
 
@@ -257,6 +270,7 @@ class Supervisor:
                     "port": self.port,
                     "supervisor_pid": os.getpid(), "mode": "realtime" if self.realtime else "lockstep",
                     "scenario": self.sc.name, "stack": self.stack.name, "security": self.stack.security,
+                    "seed": self.seed, "faults": self.env.get(ENV_FAULTS),
                     "keys": self.stack.keys if self.stack.security == "mtls" else None},
                     indent=2) + "\n")
                 if not self._start_all(alive):
@@ -271,8 +285,9 @@ class Supervisor:
                     if time.monotonic() - last_line > 0.5:
                         last_line = time.monotonic()
                         self._status_line(book)
+                self.tokens_gone = {k: v for k, v in alive.gone.items() if v}  # before the stop takes them
                 if not book.over:  # Ctrl-C, a failed service, a stall: the world ends the run
-                    self._halt(bus, book)
+                    self._halt(bus, book, alive)
                 # Messages of ticks up to the end may still be in flight: drain briefly.
                 drain = time.monotonic() + 0.3
                 while time.monotonic() < drain:
@@ -282,6 +297,7 @@ class Supervisor:
                     sys.stderr.write("\n")
                 code = EXIT_SERVICE_FAILED if self.failed else None
                 self.stop_all()
+                self._wait_elsewhere(alive)
                 write_ledger(self.run_dir, SUPERVISOR, bus.published())
                 return self._finish(book, wall0, code)
         finally:
@@ -300,7 +316,7 @@ class Supervisor:
         if self.events is not None:
             self.events.put(Event(tick=max(book.last_tick, 0), t=max(book.t, 0.0), kind=kind, detail=detail))
 
-    def _halt(self, bus, book: Books) -> None:
+    def _halt(self, bus, book: Books, alive) -> None:
         """Ask the world to end the run now and wait (up to HALT_WAIT_S) for its end event, so
         the run has one end also when it is cut short; a world that is gone ends it where it was."""
         why = "interrupted (Ctrl-C)" if self.interrupted else (
@@ -309,12 +325,62 @@ class Supervisor:
         self._event(book, "halt", why)
         self.say(f"event=halt why={why!r} tick={book.last_tick}")
         deadline = time.monotonic() + HALT_WAIT_S
-        while not book.over and time.monotonic() < deadline and any(
-                c.running for c in self.children if c.spec.name == WORLD):
+        while not book.over and time.monotonic() < deadline and (WORLD in alive.alive or any(
+                c.running for c in self.children if c.spec.name == WORLD)):
             for _, m in bus.recv(timeout=0.05):
                 book.take(m)
         if not book.over:
             book.end_at_last_truth("the world did not end the run")
+
+    def _wait_elsewhere(self, alive, timeout: float = 2 * STOP_GRACE_S) -> None:
+        """After the run: until the services started elsewhere (--only) are gone too, so their
+        last stats and digests (written as they stop) are in when summary.json is made. A
+        joined host (up --join) stops its services at the world's end event."""
+        if self.elsewhere and not alive.wait_for(self.elsewhere, timeout, present=False):
+            self.say(f"event=elsewhere_still_up services={sorted(set(self.elsewhere) & alive.alive)}")
+
+    def _run_joined(self) -> int:
+        """up --join DIR: this host's services (--only) of the run in DIR, as clients of its router.
+
+        They are started, watched and restarted as in any run; they are stopped when the run
+        ends (the world's end event), when its supervisor is gone, or on Ctrl-C. The books and
+        summary.json are the run's own supervisor's; exit 0 when nothing here failed."""
+        from common.bus import Bus
+
+        prev = signal.signal(signal.SIGINT, self._on_sigint)
+        signal.signal(signal.SIGTERM, self._on_sigint)
+        book = Books(self.sc, self.stack.hold_reached_s)
+        self.cpu_latency = CpuLatency(self.stack.cpu_latency_us)
+        try:
+            with Bus(SUPERVISOR, self.ns, fault_layer=False, profile="secure", connect=[self.endpoint], listen=[],
+                     credentials=self.logins.get(ENV_CREDENTIALS), keys=self.logins.get(ENV_KEYS)) as bus:
+                bus.subscribe(bus.topics.events(), Event)
+                self.events = bus.publisher(bus.topics.supervisor_events(), Event)
+                alive = bus.watch_alive("*")
+                self.say(f"event=join pid={os.getpid()} run={self.join} connect={self.endpoint} ns={self.ns} "
+                         f"services={[c.name for c in self.children]}")
+                if not alive.wait_for([SUPERVISOR], self.stack.readiness_timeout):
+                    sys.stderr.write(f"flexform: no supervisor of the run in {self.join} answers at "
+                                     f"{self.endpoint} (ns {self.ns})\n")
+                    return EXIT_SERVICE_FAILED
+                if not self._start_all(alive):
+                    return EXIT_SERVICE_FAILED
+                while not self.interrupted and self.failed is None and not book.over:
+                    time.sleep(SUPERVISE_PERIOD_S)
+                    for _, m in bus.poll():
+                        book.take(m)
+                    self._watch_children(book)
+                    if SUPERVISOR not in alive.alive:
+                        self.say("event=supervisor_gone")
+                        break
+                self.say(f"event=end over={book.over} failed={self.failed} interrupted={self.interrupted}")
+                self.stop_all()
+                return EXIT_SERVICE_FAILED if self.failed else EXIT_OK
+        finally:
+            self.stop_all()
+            self.cpu_latency.release()
+            signal.signal(signal.SIGINT, prev)
+            self.log.close()
 
     def _start_all(self, alive) -> bool:
         """Spawn every child at once, in stack order, then wait until each is alive.
@@ -470,6 +536,7 @@ class Supervisor:
         s["stack"]["wall_s"] = round(wall, 3)
         s["stack"]["realtime_factor"] = round(book.t / run_wall, 3) if run_wall > 0 else None
         s["recording"] = self._recording_account()
+        s["outage"] = outage(read_stats(self.run_dir), self.tokens_gone)
         (self.run_dir / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
         if code is None:
             code = run_exit_code(s)

@@ -106,6 +106,7 @@ def _row(r: dict) -> str:
 
 
 REPEATS = 3  # lockstep pairs (with / without recorder) per `bench stack`
+SECURE_REPEATS = 5  # lockstep pairs (mesh / secure) per `bench secure`
 
 
 def cpu_per_tick(summary: dict) -> dict[str, float]:
@@ -141,13 +142,7 @@ def run_stack(scenario: str, *extra: str) -> dict:
 
 def stack_records(quick: bool = False) -> list[dict]:
     """Lockstep real-time factor and per-hop latency; realtime state->command latency."""
-    scenario = "paper-s1"
-    if quick:
-        import tempfile
-
-        text = (Path(__file__).resolve().parent.parent / "deploy/scenarios/paper-s1.toml").read_text()
-        scenario = str(Path(tempfile.mkdtemp(prefix="flexform-bench-")) / "paper-s1-short.toml")
-        Path(scenario).write_text(text.replace("t_max = 45.0", "t_max = 3.0"))
+    scenario = _short_paper_s1() if quick else "paper-s1"
     records = []
     # Alternating pairs, median of each: one run varies by +-10 % and the recorder's cost is
     # about that size, so a single pair cannot tell it.
@@ -186,6 +181,46 @@ def stack_records(quick: bool = False) -> list[dict]:
                     "sched": scheduling(s), "cpu_latency": st.get("cpu_latency")})
     print(_stack_row(records[-1]), flush=True)
     return records
+
+
+def secure_records(quick: bool = False) -> list[dict]:
+    """The secure profile (router + clients, ACL, a login each) against the peer mesh, in one
+    run of the bench: paper-s1 lockstep in alternating pairs (the ratio of their median
+    real-time factors) and one realtime run of each (state->command latency)."""
+    scenario = _short_paper_s1() if quick else "paper-s1"
+    profiles = [("mesh", ()), ("secure", ("--secure",))]
+    runs: dict[str, list[dict]] = {name: [] for name, _ in profiles}
+    for _ in range(1 if quick else SECURE_REPEATS):
+        for name, extra in profiles:
+            runs[name].append(run_stack(scenario, "--no-record", *extra))
+    rtf = {n: statistics.median(r["stack"]["realtime_factor"] for r in runs[n]) for n, _ in profiles}
+    records = []
+    for name, extra in profiles:
+        rt = run_stack(scenario, "--no-record", "--realtime", *extra)["stack"]
+        records.append({"name": f"paper-s1/{name}", "profile": name, "n_robots": 4,
+                        "lockstep_rtf": rtf[name],
+                        "lockstep_rtf_runs": [r["stack"]["realtime_factor"] for r in runs[name]],
+                        "lockstep_digests": sorted({json.dumps(r["stack"]["digests"]) for r in runs[name]}),
+                        "realtime_state_to_cmd_ms_p50": rt["state_to_cmd_ms"]["p50"],
+                        "realtime_state_to_cmd_ms_p99": rt["state_to_cmd_ms"]["p99"],
+                        "realtime_deadline_misses": rt["deadline_misses"], "realtime_hops_ms": rt.get("hops_ms")})
+    ratio = rtf["secure"] / rtf["mesh"] if rtf["mesh"] else None
+    for r in records:
+        r["secure_over_mesh_rtf"] = round(ratio, 3) if ratio else None
+        print(f"{r['name']:<20} lockstep rtf median {r['lockstep_rtf']} (runs {r['lockstep_rtf_runs']})  "
+              f"realtime state->cmd p50={r['realtime_state_to_cmd_ms_p50']} ms "
+              f"p99={r['realtime_state_to_cmd_ms_p99']} ms  misses={r['realtime_deadline_misses']}", flush=True)
+    print(f"secure / mesh lockstep real-time factor: {ratio:.3f}" if ratio else "no ratio", flush=True)
+    return records
+
+
+def _short_paper_s1() -> str:
+    import tempfile
+
+    text = (Path(__file__).resolve().parent.parent / "deploy/scenarios/paper-s1.toml").read_text()
+    scenario = str(Path(tempfile.mkdtemp(prefix="flexform-bench-")) / "paper-s1-short.toml")
+    Path(scenario).write_text(text.replace("t_max = 45.0", "t_max = 3.0"))
+    return scenario
 
 
 def _stack_row(r: dict) -> str:
@@ -259,6 +294,8 @@ def main(args) -> int:
         records = controller_records(quick=args.quick)
     elif args.what == "stack":
         records = stack_records(quick=args.quick)
+    elif args.what == "secure":
+        records = secure_records(quick=args.quick)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(2)
     if args.json:

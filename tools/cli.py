@@ -73,10 +73,11 @@ def cmd_up(args: argparse.Namespace) -> int:
     sc = load_scenario(scenario_arg)
     _check_scene(sc, args.allow_unsafe_start)
     scenario_path = str(resolve_scenario_path(scenario_arg).resolve())
-    out = Path(args.out) if args.out else _default_run_dir(sc.name)
-    if out.exists() and any(out.iterdir()):
+    join = _joined_run(args, sc.name, stack.readiness_timeout) if args.join else None
+    out = Path(args.out) if args.out else Path(args.join) if args.join else _default_run_dir(sc.name)
+    if out.exists() and any(out.iterdir()) and not args.join:
         raise ConfigError(str(out), "--out", "run folder exists and is not empty (nothing is overwritten)")
-    ns = args.ns or f"run-{secrets.token_hex(3)}"
+    ns = join["ns"] if join else args.ns or f"run-{secrets.token_hex(3)}"
     extra = {CONTROLLER: ["--backend", args.backend]} if args.backend else {}
     from dataclasses import replace
 
@@ -114,6 +115,15 @@ def cmd_up(args: argparse.Namespace) -> int:
         if not faults.is_file():
             raise ConfigError(str(faults), "--faults", "no such faults file")
         _check_faults_file(faults)
+    if join:
+        faults = Path(join["faults"]) if join.get("faults") else None
+        sup = Supervisor(stack, sc, scenario_path, out, ns=ns, realtime=join["mode"] == "realtime",
+                         seed=join["seed"], quiet=True, extra_args=extra, faults=faults, only=only,
+                         observers=observers, join=Path(args.join))
+        code = sup.run()
+        print(f"flexform up --join: {', '.join(c.name for c in sup.children)} "
+              f"{'failed: ' + sup.failed if sup.failed else 'done'}; the run's summary is in {args.join}")
+        return code
     sup = Supervisor(stack, sc, scenario_path, out, ns=ns, realtime=args.realtime, seed=args.seed,
                      quiet=args.quiet, extra_args=extra, faults=faults, only=only, port=args.port,
                      host=args.host, observers=observers)
@@ -124,6 +134,33 @@ def cmd_up(args: argparse.Namespace) -> int:
     print(summary_table(s))
     print(f"run folder: {out}  (summary.json, logs/)")
     return run_exit_code(s)  # the same rule as `flexform sim`, from what summary.json says
+
+
+def _joined_run(args: argparse.Namespace, scenario: str, timeout: float) -> dict:
+    """up --join DIR: the run's stack.json (waited for up to timeout s: that host may still be
+    starting), checked against this command line; the run's own options come from it."""
+    folder = Path(args.join)
+    where = str(folder / "stack.json")
+    for opt in ("ns", "seed", "port", "faults", "wait_for"):
+        if getattr(args, opt) is not None:
+            raise ConfigError(where, "--join", f"--{opt.replace('_', '-')} comes from the joined run; "
+                                               "give it to the run's own `flexform up`")
+    if args.realtime or args.secure or args.host != "127.0.0.1" or args.monitor:
+        raise ConfigError(where, "--join", "--realtime, --secure, --host and --monitor come from the joined run")
+    if not args.only:
+        raise ConfigError(where, "--join", "name this host's services with --only (e.g. world,driver)")
+    deadline = time.monotonic() + timeout
+    while not (folder / "stack.json").is_file():
+        if time.monotonic() > deadline:
+            raise ConfigError(where, "--join", f"no run there within {timeout:g} s (start its `flexform up` first)")
+        time.sleep(0.1)
+    info = json.loads((folder / "stack.json").read_text())
+    if info.get("security", "none") == "none":
+        raise ConfigError(where, "--join", "that run is not secure: hosts join a run's router "
+                                           "(its `flexform up --secure` or `--keys DIR`; docs/security.md)")
+    if info.get("scenario") != scenario:
+        raise ConfigError(where, "--join", f"that run is scenario {info.get('scenario')!r}, not {scenario!r}")
+    return info
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
@@ -253,6 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--no-record", action="store_true", help="do not run the MCAP recorder")
     u.add_argument("--monitor", action="store_true", help="also run the Rerun monitor (flexform monitor --spawn)")
     u.add_argument("--only", metavar="S,..", help="start only these services (others are brought up elsewhere)")
+    u.add_argument("--join", metavar="DIR",
+                   help="start this host's services (--only) in the secure run whose folder is DIR, as "
+                        "clients of its router: another host's share of one run (docs/security.md)")
     u.add_argument("--wait-for", metavar="S,..",
                    help="tick 0 also waits for these services outside the stack (e.g. a `flexform monitor "
                         "--connect` started first: it sees the run from its start)")
@@ -281,7 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
     ki.set_defaults(func=cmd_keys)
 
     b = sub.add_parser("bench", help="benchmarks, printed and written as JSON")
-    b.add_argument("what", choices=("controller", "stack"), help="which benchmark")
+    b.add_argument("what", choices=("controller", "stack", "secure"),
+                   help="which benchmark (secure: the secure profile against the peer mesh)")
     b.add_argument("--json", metavar="FILE", help="also write the records as JSON")
     b.add_argument("--quick", action="store_true", help="fewer ticks (a smoke run, not for docs)")
     b.add_argument("--wait-idle", metavar="LOAD", type=load_limit,

@@ -21,11 +21,12 @@ from .stack_util import ROOT, Up, scenario_variant
 pytestmark = pytest.mark.timeout(300)
 
 
-def secure_stack(tmp_path, sc, security: str, keys=None) -> str:
+def secure_stack(tmp_path, sc, security: str, keys=None, realtime: bool = False) -> str:
     text = (ROOT / "deploy" / "stacks" / "default.toml").read_text()
     extra = f'security = "{security}"' + (f'\nkeys = "{keys}"' if keys else "")
     text = text.replace('scenario = "paper-s1"', f'scenario = "{sc}"\n{extra}')
-    text = re.sub(r"(?m)^rt_priority = \d+", "", text)  # lockstep: the same run at any priority
+    if not realtime:
+        text = re.sub(r"(?m)^rt_priority = \d+", "", text)  # lockstep: the same run at any priority
     path = tmp_path / f"{security}.toml"
     path.write_text(text)
     return str(path)
@@ -124,3 +125,17 @@ def test_rogues_change_nothing_on_a_secure_run(tmp_path):
         assert loud["stack"]["rejected"] == 0  # nothing reached a node to be rejected
         assert c_loud == c_quiet, security  # the recording holds none of the rogues' messages
         assert loud["faults"] == quiet["faults"]
+        # the router says what it refused, a few lines for 3000 messages (rate-limited)
+        said = [ln for ln in (tmp_path / security / "logs" / "router.log").read_text().splitlines()
+                if "event=refused" in ln]
+        for who, what, robot in WRONG_ROLE:
+            key = getattr(Topics(f"t-secure-{security}"), what)(*([robot] if robot is not None else []))
+            mine = [ln for ln in said if f"who={who} action=Put flow=ingress key={key} " in ln]
+            # (the rogue closes its session right after its puts: some may never leave it)
+            assert mine and 0 < sum(int(re.search(r" n=(\d+)", ln).group(1)) for ln in mine) <= 1000, (who, said)
+        refused_at_the_door = ["who=no_credentials", "who=wrong_password"] if security == "usrpwd" else ["why=tls_refused"]
+        assert all(any(w in ln for ln in said) for w in refused_at_the_door), said
+        assert len(said) <= 12, said
+    quiet_said = [ln for ln in (tmp_path / "quiet" / "logs" / "router.log").read_text().splitlines()
+                  if "event=refused" in ln]
+    assert quiet_said == []  # a stack that keeps to its table is refused nothing

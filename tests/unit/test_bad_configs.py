@@ -9,6 +9,7 @@ behind (each `up` gets its own namespace, looked for in every process's cmdline)
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -130,6 +131,17 @@ def cases(tmp_path: Path):
     out.append(("up:keys_folder_without_keys", ["up", "paper-s1", "--keys", str(tmp_path / "no-keys"), "--ns", ns,
                                                 "--out", str(tmp_path / "up-no-keys")],
                 REPO / "deploy" / "stacks" / "default.toml", "keys", ns))
+    # up --join: another host's share of a run (the run's own options come from its stack.json)
+    for name, info, extra in [("join_an_open_run", {"security": "none"}, ["--only", "world,driver"]),
+                              ("join_without_only", {}, []),
+                              ("join_with_own_ns", {}, ["--only", "world", "--ns", "mine"]),
+                              ("join_another_scenario", {"scenario": "paper-s2"}, ["--only", "world"])]:
+        run = tmp_path / name
+        run.mkdir()
+        (run / "stack.json").write_text(json.dumps({"ns": "t-bad-join", "connect": "tcp/127.0.0.1:1", "seed": 1,
+                                                    "mode": "lockstep", "scenario": "paper-s1",
+                                                    "security": "usrpwd", **info}))
+        out.append((f"up:{name}", ["up", "paper-s1", "--join", str(run), *extra], run / "stack.json", "--join", None))
     return out
 
 
