@@ -20,6 +20,7 @@ from pathlib import Path
 from common.dataflow import Ports
 from common.node import node_parser, setup_logging
 from common.topics import ROUTER
+from common.zenoh_conf import set_runtime
 from services.router.refusals import Refusals
 
 PORTS = Ports(ROUTER)  # no data of its own
@@ -75,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    set_runtime()  # Zenoh's thread pools as in every node (common/zenoh_conf.py), before any Zenoh call
     zlog = ZenohLog(log)
     zenoh.init_log_from_env_or(ZENOH_LOG)
     with zenoh.open(zenoh.Config.from_json5(json.dumps(conf))) as session:
