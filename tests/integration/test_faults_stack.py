@@ -45,7 +45,7 @@ drop = 0.2
 delay = 3
 """
 WALL_CLOCK = {"wall_s", "realtime_factor", "tick_ms", "qp_ms", "pids", "state_to_cmd_ms", "hops_ms", "cpu_s",
-              "supervisor_cpu_s", "arrival_lag_ms", "queue_lag_ms", "most_queued"}
+              "supervisor_cpu_s", "arrival_lag_ms", "queue_lag_ms", "most_queued", "longest_gap_ms"}
 
 
 def without_wall_clock(x):
