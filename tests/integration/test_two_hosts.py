@@ -100,7 +100,10 @@ def test_realtime_over_two_hosts_rides_out_link_loss_and_a_partition(tmp_path):
     """paper-s1 in realtime with 5 % of the packets across the link dropped all along, and the
     link cut for 2 s mid-run: the robots brake on their watchdogs, the sessions hold, the run
     reaches the target with no contact, and summary.json shows the gap."""
-    stack = secure_stack(tmp_path, "paper-s1", "usrpwd", realtime=True)
+    # t_max 90 s, not 45: with the link's loss and a cut the run gets there later (40 s alone,
+    # past 45 s once under a busy core); what is tested is that it gets there, safely
+    sc = scenario_variant(tmp_path, "paper-s1", t_max=90.0)
+    stack = secure_stack(tmp_path, sc, "usrpwd", realtime=True)
     # TCP's minimum retransmission timeout down from Linux's 200 ms to 10 ms on the link's route,
     # as docs/security.md tells people to do on a lossy link: with 200 ms every lost segment
     # stalls its stream for 200 ms or more, and at 5 % loss the run is safe but does not get
@@ -119,7 +122,7 @@ def test_realtime_over_two_hosts_rides_out_link_loss_and_a_partition(tmp_path):
             raise
         base, robot, s = split.wait()
     assert (base, robot) == (0, 0), split.output()
-    assert s["reached"] and not any(s["contacts"].values()), s
+    assert s["reached"] and not any(s["contacts"].values()), {k: s[k] for k in ("final", "min_dist", "outage")}
     out = s["outage"]
     # every link across the veth was silent for the partition (the world<->driver loop too: it
     # goes through the base's router), and no more than a few seconds
