@@ -143,17 +143,16 @@ class Hops:
         self.last_ns: dict[str, int] = {}  # key -> wall time of its last arrival
         self.gap_ns: dict[str, int] = {}  # hop -> longest gap on one of its keys
 
-    def add(self, hop: str, stamp_ns: int, key: str | None = None) -> None:
+    def add(self, hop: str, stamp_ns: int, key: str) -> None:
         w = self.samples.get(hop)
         if w is None:
             w = self.samples[hop] = Window(self.keep)
         now = time.time_ns()
         w.append((now - stamp_ns) / 1e6)
-        if key is not None:
-            last = self.last_ns.get(key)
-            if last is not None and now - last > self.gap_ns.get(hop, 0):
-                self.gap_ns[hop] = now - last
-            self.last_ns[key] = now
+        last = self.last_ns.get(key)
+        if last is not None and now - last > self.gap_ns.get(hop, 0):
+            self.gap_ns[hop] = now - last
+        self.last_ns[key] = now
 
     def summary(self) -> dict[str, dict]:
         return {hop: {**w.percentiles(digits=4), "gap_max_ms": round(self.gap_ns.get(hop, 0) / 1e6, 1)}

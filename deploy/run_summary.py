@@ -291,13 +291,13 @@ def combine_hops(stats: dict[str, dict]) -> dict:
             for hop, vs in sorted(by_hop.items())}
 
 
-def outage(stats: dict[str, dict], tokens_gone: dict[str, int]) -> dict:
+def outage(stats: dict[str, dict], hops: dict[str, dict], tokens_gone: dict[str, int]) -> dict:
     """What a lost link or a partition left: the longest gap between two arrivals per hop
     (any receiver, one key), the ticks the drivers' watchdogs and the world's onboard watchdog
     braked, and how often each service's liveliness token went and came back during the run
     (its session lost and opened again; Zenoh keeps a session through a gap shorter than its
     lease, so a 2 s partition shows as a gap, not as a lost token)."""
-    return {"longest_gap_ms": {hop: v["gap_max_ms"] for hop, v in combine_hops(stats).items()},
+    return {"longest_gap_ms": {hop: v["gap_max_ms"] for hop, v in hops.items()},  # combine_hops
             "driver_braking_ticks": {k: v.get("braking_ticks", 0) for k, v in sorted(stats.items())
                                      if k.startswith(DRIVER + "-")},
             "onboard_brake_ticks": stats.get(WORLD, {}).get("absent_robot_ticks", 0),

@@ -265,7 +265,8 @@ class Supervisor:
                          f"mode={'realtime' if self.realtime else 'lockstep'} "
                          f"cpu_latency={self.cpu_latency.state!r}")
                 # how other tools join this run: flexform monitor/faults --run DIR read it
-                (self.run_dir / "stack.json").write_text(json.dumps({
+                tmp = self.run_dir / "stack.json.tmp"  # then renamed: a joining host never reads half
+                tmp.write_text(json.dumps({
                     "ns": self.ns, "connect": self.endpoint if self.secure else f"tcp/{self.host}:{self.port}",
                     "port": self.port,
                     "supervisor_pid": os.getpid(), "mode": "realtime" if self.realtime else "lockstep",
@@ -273,6 +274,7 @@ class Supervisor:
                     "seed": self.seed, "faults": self.env.get(ENV_FAULTS),
                     "keys": self.stack.keys if self.stack.security == "mtls" else None},
                     indent=2) + "\n")
+                tmp.replace(self.run_dir / "stack.json")
                 if not self._start_all(alive):
                     return self._finish(book, wall0, EXIT_SERVICE_FAILED)
                 last_line = 0.0
@@ -536,7 +538,7 @@ class Supervisor:
         s["stack"]["wall_s"] = round(wall, 3)
         s["stack"]["realtime_factor"] = round(book.t / run_wall, 3) if run_wall > 0 else None
         s["recording"] = self._recording_account()
-        s["outage"] = outage(read_stats(self.run_dir), self.tokens_gone)
+        s["outage"] = outage(read_stats(self.run_dir), s["stack"]["hops_ms"], self.tokens_gone)
         (self.run_dir / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
         if code is None:
             code = run_exit_code(s)

@@ -75,7 +75,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     scenario_path = str(resolve_scenario_path(scenario_arg).resolve())
     join = _joined_run(args, sc.name, stack.readiness_timeout) if args.join else None
     out = Path(args.out) if args.out else Path(args.join) if args.join else _default_run_dir(sc.name)
-    if out.exists() and any(out.iterdir()) and not args.join:
+    if out.exists() and any(out.iterdir()) and not (args.join and out.resolve() == Path(args.join).resolve()):
         raise ConfigError(str(out), "--out", "run folder exists and is not empty (nothing is overwritten)")
     ns = join["ns"] if join else args.ns or f"run-{secrets.token_hex(3)}"
     extra = {CONTROLLER: ["--backend", args.backend]} if args.backend else {}
@@ -150,16 +150,32 @@ def _joined_run(args: argparse.Namespace, scenario: str, timeout: float) -> dict
     if not args.only:
         raise ConfigError(where, "--join", "name this host's services with --only (e.g. world,driver)")
     deadline = time.monotonic() + timeout
-    while not (folder / "stack.json").is_file():
-        if time.monotonic() > deadline:
-            raise ConfigError(where, "--join", f"no run there within {timeout:g} s (start its `flexform up` first)")
-        time.sleep(0.1)
-    info = json.loads((folder / "stack.json").read_text())
+    while True:  # polled: that host may start later, and writes stack.json once it is up
+        try:
+            info = json.loads((folder / "stack.json").read_text())
+            break
+        except (OSError, ValueError) as e:
+            if time.monotonic() > deadline:
+                why = "no run there" if isinstance(e, FileNotFoundError) else f"unreadable ({e})"
+                raise ConfigError(where, "--join", f"{why} within {timeout:g} s (start its `flexform up` first)") \
+                    from None
+            time.sleep(0.1)
+    missing = [k for k in ("ns", "connect", "mode", "seed", "scenario") if k not in info] \
+        if isinstance(info, dict) else []
+    if not isinstance(info, dict) or missing:
+        raise ConfigError(where, "--join", f"not a run's stack.json (no {', '.join(missing) or 'object'})")
     if info.get("security", "none") == "none":
         raise ConfigError(where, "--join", "that run is not secure: hosts join a run's router "
                                            "(its `flexform up --secure` or `--keys DIR`; docs/security.md)")
     if info.get("scenario") != scenario:
         raise ConfigError(where, "--join", f"that run is scenario {info.get('scenario')!r}, not {scenario!r}")
+    if info["security"] == "usrpwd" and not args.keys:
+        from common.credentials import FILE_NAME, CredentialsError, check_private
+
+        try:  # before anything starts: every process here logs in from it
+            check_private(folder / FILE_NAME)
+        except CredentialsError as e:
+            raise ConfigError(where, "--join", str(e)) from None
     return info
 
 

@@ -52,7 +52,7 @@ class Refusals:
         if "authorized to " in line:
             m = DECISION.search(line)
             if m is None:
-                return self._pass(line, now, force=True) if " is unauthorized to " in line else []
+                return self._pass(line, now) if " is unauthorized to " in line else []  # a new format
             if m.group("subject") and (w := WHO.search(m.group("subject"))):
                 self.who[m.group("zid")] = w.group(1)
             if m.group("subject") and self.caching.get(thread) == (m.group("flow"), m.group("key")):
@@ -90,11 +90,11 @@ class Refusals:
         self.counts[what] = self.counts.get(what, 0) + 1
         return self.flush(now)
 
-    def _pass(self, line: str, now: float, force: bool = False) -> list[str]:
+    def _pass(self, line: str, now: float) -> list[str]:
         m = MESSAGE.search(line)
         text = m.group(1) if m else LEVEL.split(line, maxsplit=1)[-1].strip()
         last = self.passed.get(text)
-        if not force and last is not None and now - last < self.period:
+        if last is not None and now - last < self.period:
             return []
         self.passed[text] = now
         return [f"event=zenoh {text}"]

@@ -52,6 +52,21 @@ class Split:
             time.sleep(0.05)
         raise AssertionError(f"the world did not start within {timeout} s\n{self.output()}")
 
+    def wait_tick(self, tick: int, timeout: float = 120) -> None:
+        """Until the world's stats (rewritten each second) say it has stepped past ``tick``: a
+        point of the run itself, whatever the machine's speed."""
+        deadline = time.monotonic() + timeout
+        stats = self.run_dir / "stats" / "world.json"
+        while time.monotonic() < deadline:
+            try:
+                if json.loads(stats.read_text())["tick"] >= tick:
+                    return
+            except (OSError, ValueError, KeyError):
+                pass  # not written yet, or being replaced
+            assert self.base.poll() is None and self.robot.poll() is None, self.output()
+            time.sleep(0.05)
+        raise AssertionError(f"the world did not reach tick {tick} within {timeout} s\n{self.output()}")
+
     def wait(self, timeout: float = 200) -> tuple[int, int, dict]:
         try:
             base = self.base.wait(timeout)
@@ -113,9 +128,9 @@ def test_realtime_over_two_hosts_rides_out_link_loss_and_a_partition(tmp_path):
         try:
             split.wait_started()
             hosts.loss(5)
-            time.sleep(8.0)
+            split.wait_tick(800)  # mid-run: 8 s of sim time (the target is held from ~40 s)
             hosts.partition()
-            time.sleep(2.0)
+            time.sleep(2.0)  # not a wait for anything: the partition lasts 2 s of wall time
             hosts.loss(5)
         except BaseException:
             split.close()

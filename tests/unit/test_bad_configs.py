@@ -132,15 +132,20 @@ def cases(tmp_path: Path):
                                                 "--out", str(tmp_path / "up-no-keys")],
                 REPO / "deploy" / "stacks" / "default.toml", "keys", ns))
     # up --join: another host's share of a run (the run's own options come from its stack.json)
+    run_info = {"ns": "t-bad-join", "connect": "tcp/127.0.0.1:1", "seed": 1, "mode": "lockstep",
+                "scenario": "paper-s1", "security": "usrpwd"}
     for name, info, extra in [("join_an_open_run", {"security": "none"}, ["--only", "world,driver"]),
                               ("join_without_only", {}, []),
                               ("join_with_own_ns", {}, ["--only", "world", "--ns", "mine"]),
-                              ("join_another_scenario", {"scenario": "paper-s2"}, ["--only", "world"])]:
+                              ("join_another_scenario", {"scenario": "paper-s2"}, ["--only", "world"]),
+                              ("join_not_a_run", ["a list"], ["--only", "world"]),
+                              ("join_without_credentials", None, ["--only", "world"])]:
         run = tmp_path / name
         run.mkdir()
-        (run / "stack.json").write_text(json.dumps({"ns": "t-bad-join", "connect": "tcp/127.0.0.1:1", "seed": 1,
-                                                    "mode": "lockstep", "scenario": "paper-s1",
-                                                    "security": "usrpwd", **info}))
+        (run / "stack.json").write_text(json.dumps(info if isinstance(info, list) else {**run_info, **(info or {})}))
+        if info is not None:  # a usrpwd run has its credentials file (the last case: none)
+            (run / "credentials").write_text("world:pw\n")
+            (run / "credentials").chmod(0o600)
         out.append((f"up:{name}", ["up", "paper-s1", "--join", str(run), *extra], run / "stack.json", "--join", None))
     return out
 

@@ -29,13 +29,27 @@ def test_empty_window_has_no_percentiles():
 def test_hops_keep_one_window_per_hop_in_ms():
     h = Hops(keep=100)
     for lag_ns in (1_000_000, 3_000_000):  # messages stamped 1 ms and 3 ms ago
-        h.add("a->b", time.time_ns() - lag_ns)
+        h.add("a->b", time.time_ns() - lag_ns, "k")
     s = h.summary()
     assert set(s) == {"a->b"} and s["a->b"]["n"] == 2
     # p50 interpolates to 2 ms plus the microseconds between stamping and add(); the upper
     # bound leaves room for a scheduler pause on a loaded CI machine. It fails if Hops stopped
     # converting ns to ms (p50 would be ~2e6 or ~2e-3) or lost a sample.
     assert 1.0 <= s["a->b"]["p50"] < 10.0 and s["a->b"]["p99"] >= s["a->b"]["p50"]
+
+
+def test_the_longest_gap_is_per_key_not_between_keys(monkeypatch):
+    """Two robots' states on one hop, each every 10 ms, one of them silent for 2 s: the hop's gap
+    is that robot's 2 s, not the 10 ms between the two keys' arrivals."""
+    now = [0]
+    monkeypatch.setattr(time, "time_ns", lambda: now[0])
+    h = Hops()
+    for t_ms in range(0, 3000, 10):
+        now[0] = t_ms * 1_000_000
+        h.add("driver->controller", now[0], "robot/0/state")
+        if not 500 <= t_ms < 2500:
+            h.add("driver->controller", now[0], "robot/1/state")
+    assert h.summary()["driver->controller"]["gap_max_ms"] == 2010.0
 
 
 def test_histogram_percentiles_are_bin_edges_over_the_whole_series():
