@@ -253,6 +253,7 @@ class Books:
             "faults": sum_faults(stats),
         }
         out["controller"]["brakes"] = ctrl.get("brakes")
+        out["controller"]["pruning"] = ctrl.get("pruning")
         return out
 
     def outcome(self) -> dict:

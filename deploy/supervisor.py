@@ -45,6 +45,7 @@ from common.verdict import run_exit_code
 from deploy.graph import check_stack, consumers, stack_grants
 from deploy.run_summary import Books, RunRecord, outage, read_stats
 from deploy.stack import ProcessSpec, Stack
+from services.controller.backends import DEFAULT_BACKEND
 
 EXIT_OK, EXIT_UNSAFE, EXIT_BAD_INPUT, EXIT_SERVICE_FAILED = 0, 1, 2, 3
 STOP_GRACE_S = 5.0
@@ -56,6 +57,12 @@ SUPERVISE_PERIOD_S = 0.02
 HALT_WAIT_S = 3.0  # how long a halted run waits for the world's end event
 
 BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _last_value(argv: list[str], flag: str) -> str | None:
+    """The value of the last `flag VALUE` in argv (argparse's rule: a later one overrides), or None."""
+    values = [argv[i + 1] for i in range(len(argv) - 1) if argv[i] == flag]
+    return values[-1] if values else None
 
 
 def free_port() -> int:
@@ -525,8 +532,8 @@ class Supervisor:
     # ------------------------------------------------------------------ summary
 
     def record(self) -> RunRecord:
-        backend = next((c.argv[c.argv.index("--backend") + 1] for c in self.children
-                        if c.spec.name == CONTROLLER and "--backend" in c.argv), "daqp")
+        backend = next((_last_value(c.argv, "--backend") for c in self.children if c.spec.name == CONTROLLER),
+                       None) or DEFAULT_BACKEND
         return RunRecord(self.run_dir, self.realtime, self.seed, backend, self.interrupted, self.failed,
                          [(c.name, c.restarts, c.pids) for c in self.children], self.cpu_latency.state)
 

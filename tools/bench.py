@@ -65,35 +65,50 @@ def _record(name: str, sc, backend: str, res, **extra) -> dict:
             "first_tick_ms": round(float(res.trajectory["tick_ms"][0]), 3), **extra}
 
 
-def compile_ms(sc) -> dict[str, float]:
+def compile_ms(sc, prune: bool | None = None) -> dict[str, float]:
     """cvxpy-param's compile of this scene's row set (both problems, self-checks included): a
-    first one (cache cleared) and a second, cached one; the time to a ready Controller."""
+    first one (cache cleared) and a second, cached one; the time to a ready Controller. A
+    pruned controller compiles its row sets as it meets them (`sets_built`, in the run)."""
     from services.controller import qp_param
     from services.controller.core import Controller
 
     qp_param._CACHE.clear()
     t0 = time.perf_counter()
-    Controller(sc, backend="cvxpy-param")
+    Controller(sc, backend="cvxpy-param", prune=prune)
     t1 = time.perf_counter()
-    Controller(sc, backend="cvxpy-param")
+    Controller(sc, backend="cvxpy-param", prune=prune)
     t2 = time.perf_counter()
     return {"compile_ms": round(1e3 * (t1 - t0), 1), "compile_cached_ms": round(1e3 * (t2 - t1), 2)}
 
 
 def controller_records(quick: bool = False) -> list[dict]:
+    from services.controller.core import Controller
+    from services.controller.prune import PrunedQP
+
     records = []
     scenes = [(name, load_scenario(name)) for name in ("paper-s1", "paper-s2")]
     scenes = [(name, sc.replace(t_max=2.0) if quick else sc) for name, sc in scenes]
     scenes += [(f"random-n{n}", parse_scenario(random_scenario(n, seed=n, t_max=0.5 if quick else 3.0),
                                                f"<random n={n}>")) for n in SCALING_N]
     for name, sc in scenes:
+        pruned = Controller(sc, backend="daqp").qp
+        # a scene whose controller prunes (prune.py: more than PRUNE_ABOVE_ROWS rows) also runs
+        # unpruned, each backend's two runs back to back: the A/B of issue 16
+        prunes = (True, False) if isinstance(pruned, PrunedQP) else (None,)
         for backend in BACKENDS:  # one scene's backends back to back: the host changes slowly
-            extra = compile_ms(sc) if backend == "cvxpy-param" else {}
-            res = run_sim(sc, backend=backend)
-            if name.startswith("random"):
-                extra["ticks_with_active_rows"] = round(float(np.mean(res.trajectory["n_active"] > 0)), 3)
-            records.append(_record(name, sc, backend, res, **extra))
-            print(_row(records[-1]), flush=True)
+            for prune in prunes:
+                extra = compile_ms(sc, prune) if backend == "cvxpy-param" else {}
+                res = run_sim(sc, backend=backend, prune=prune)
+                if name.startswith("random"):
+                    extra["ticks_with_active_rows"] = round(float(np.mean(res.trajectory["n_active"] > 0)), 3)
+                extra["rows"] = Controller(sc, backend="daqp", prune=False).rows.R
+                if prune is not None:
+                    extra["pruned"] = prune
+                    if prune:
+                        extra.update(res.summary["controller"]["pruning"])
+                label = name if prune is None else f"{name}{'' if prune else '/unpruned'}"
+                records.append(_record(label, sc, backend, res, **extra))
+                print(_row(records[-1]), flush=True)
     return records
 
 

@@ -64,12 +64,14 @@ class Progress:
 
 
 def run_sim(sc: Scenario, *, backend: str = "cvxpy-param", form: str | None = None, cbf: bool = True,
-            seed: int | None = None, progress: bool = False, hold_s: float | None = None) -> SimResult:
+            seed: int | None = None, progress: bool = False, hold_s: float | None = None,
+            prune: bool | None = None) -> SimResult:
     """Run sc to t_max, or (hold_s given) until the target has been reached and held hold_s,
-    the rule that ends a stack's run (common.verdict.HoldRule)."""
+    the rule that ends a stack's run (common.verdict.HoldRule). prune: the controller's
+    (services/controller/prune.py; None: by the row count)."""
     seed = sc.seed if seed is None else seed
     hold = None if hold_s is None else HoldRule(hold_s)
-    ctrl = Controller(sc, backend=backend, form=form, cbf_enabled=cbf)
+    ctrl = Controller(sc, backend=backend, form=form, cbf_enabled=cbf, prune=prune)
     rng = np.random.default_rng(seed)
     n, dt = sc.n, sc.dt
     steps = int(round(sc.t_max / dt))
@@ -142,7 +144,7 @@ def run_sim(sc: Scenario, *, backend: str = "cvxpy-param", form: str | None = No
         **metrics.safety(),
         "controller": {"ticks": st["ticks"], "tick_ms": tick_stats(traj["tick_ms"]),
                        "infeasible": st["infeasible"], "fallbacks": st["fallbacks"],
-                       "brakes": st["brakes"]},
+                       "brakes": st["brakes"], "pruning": ctrl.pruning()},
         "wall_s": round(wall, 3),
     }
     return SimResult(summary, traj)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.controller.prune import PRUNE_ABOVE_ROWS, PrunedQP
 from services.controller.qp import CvxpyQP, DaqpQP
 
 
@@ -17,9 +18,20 @@ BACKENDS = {"cvxpy": CvxpyQP, "cvxpy-param": _cvxpy_param, "daqp": DaqpQP}
 DEFAULT_BACKEND = "cvxpy-param"  # the card's: CVXPY-parameterized, Clarabel-solved
 
 
-def make_backend(name: str, M: np.ndarray, alpha: np.ndarray, slack_weight: float):
+# the row sets a pruned backend is built for (prune.py): DAQP's set-up is cheap, so the exact
+# set; a CVXPY compile is not, so a wider set that lasts (5 sets in 1200 ticks at N = 50)
+COVER = {"cvxpy": 1.5, "cvxpy-param": 1.5, "daqp": 1.0}
+
+
+def make_backend(name: str, M: np.ndarray, alpha: np.ndarray, slack_weight: float, prune: bool | None = None):
+    """The backend `name` for the rows M; prune: solve only the rows that can bind each tick
+    (prune.py; None: when there are more than PRUNE_ABOVE_ROWS rows)."""
     try:
         cls = BACKENDS[name]
     except KeyError:
         raise ValueError(f"unknown QP backend {name!r}; expected one of {', '.join(BACKENDS)}") from None
-    return cls(M, alpha, slack_weight)
+    if prune is None:
+        prune = len(M) > PRUNE_ABOVE_ROWS
+    if not prune:
+        return cls(M, alpha, slack_weight)
+    return PrunedQP(lambda rows: cls(rows, alpha, slack_weight), M, alpha, cover=COVER[name])

@@ -25,6 +25,7 @@ from common.scenario import Scenario
 from services.controller.backends import make_backend
 from services.controller.cbf_rows import KINDS, Obstacles, RowBuilder
 from services.controller.detour import Detour
+from services.controller.prune import PrunedQP
 
 # reached (summary.json): gamma (eq 3) < 1e-3, |e_g| < 0.05 m, |e_s| < 0.01, |e_theta| < 0.01 rad
 REACHED = {"gamma": 1e-3, "e_g": 0.05, "e_s": 0.01, "e_theta": 0.01}
@@ -60,7 +61,8 @@ class Controller:
     """Formation controller + CBF safety filter for one scenario."""
 
     def __init__(self, scenario: Scenario, *, backend: str = "cvxpy-param", form: str | None = None,
-                 cbf_enabled: bool | None = None, obstacle_slots: int | None = None):
+                 cbf_enabled: bool | None = None, obstacle_slots: int | None = None,
+                 prune: bool | None = None):
         cbf = scenario.cbf
         if form is not None:
             if form not in ("paper", "sound"):
@@ -80,7 +82,9 @@ class Controller:
         virtual = virtual_weights(scenario.start, scenario.sheet.outline_array, cbf.virtual_agents)
         self.rows = RowBuilder(cbf, self.alpha, scenario.d_r, obstacle_slots, virtual, scenario.dt)
         self.backend_name = backend
-        self.qp = make_backend(backend, self.rows.M, self.alpha, cbf.slack_weight)
+        # prune: only the rows that can bind each tick go to the QP (prune.py; None: above
+        # PRUNE_ABOVE_ROWS rows, N >= ~15)
+        self.qp = make_backend(backend, self.rows.M, self.alpha, cbf.slack_weight, prune)
         self.box = np.concatenate((self.alpha, self.alpha))
         self._neg_box = -self.box
         present = [(k, sl.start) for k, sl in self.rows.slices.items() if sl.stop > sl.start]
@@ -104,6 +108,15 @@ class Controller:
             lo[axis * self.n + idx] = hi[axis * self.n + idx] = U_pin[axis, idx]
         self.qp.set_bounds(lo, hi)
         self._pinned = True
+
+    def pruning(self) -> dict | None:
+        """What pruning did so far (prune.py: rows per solve, row sets built), None if off."""
+        if not isinstance(self.qp, PrunedQP):
+            return None
+        st = self.qp.stats
+        n = max(st["solves"], 1)
+        return {"rows": self.rows.R, "rows_needed_mean": round(st["rows_needed"] / n, 1),
+                "rows_solved_mean": round(st["rows_solved"] / n, 1), "sets_built": st["sets_built"]}
 
     @property
     def form(self) -> str:

@@ -37,13 +37,13 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     from services.controller import stale
-    from services.controller.backends import BACKENDS
+    from services.controller.backends import BACKENDS, DEFAULT_BACKEND
     from services.controller.control_status import ControlStatus
     from services.controller.core import Controller, status_message
 
     p = node_parser(CONTROLLER)
-    p.add_argument("--backend", choices=tuple(BACKENDS), default="daqp",
-                   help="QP backend (default daqp in the stack until cvxpy-param handles pinned robots fast)")
+    p.add_argument("--backend", choices=tuple(BACKENDS), default=DEFAULT_BACKEND,
+                   help=f"QP backend (default {DEFAULT_BACKEND}: CVXPY + Clarabel; daqp: the fast cross-check)")
     p.add_argument("--form", choices=("paper", "sound"))
     p.add_argument("--cmd-timeout", type=int, default=6, help="the drivers' watchdog, in control periods")
     args = p.parse_args(argv)
@@ -63,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         def counters() -> dict:
             pc = tick_ms.percentiles() if len(tick_ms) else {"p50": 0.0, "p99": 0.0}
             top = float(tick_ms.values().max()) if len(tick_ms) else 0.0
-            return {**ctrl.stats, "tick_ms": {"p50": pc["p50"], "p99": pc["p99"], "max": top}}
+            return {**ctrl.stats, "tick_ms": {"p50": pc["p50"], "p99": pc["p99"], "max": top},
+                    "pruning": ctrl.pruning()}
 
         node.announce(args.consumers, args.ready_timeout)
         # who takes part, before tick 0 (briefly: after a restart a dead one must not hold us back;

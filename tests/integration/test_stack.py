@@ -45,6 +45,8 @@ def test_paper_s1_through_the_stack(tmp_path):
     assert len(set(pids.values())) == len(services)
     assert set(s["stack"]["services"]) == set(services)
     assert s["stack"]["restarts"] == 0 and s["stack"]["rejected"] == 0
+    # the card's controller by default: CVXPY + Clarabel, as its log and the summary say
+    assert s["backend"] == "cvxpy-param" and "backend=cvxpy-param" in up.log("controller")
     # the control chain under SCHED_RR 10 where the OS allows it (else a stated refusal), the
     # recorder under it at 1 (nothing at normal priority can starve it)
     for name, svc in s["stack"]["services"].items():
@@ -93,8 +95,10 @@ def test_kill_9_mid_run(tmp_path, victim):
     """kill -9 at about t = 5 s: no contact, every robot left without fresh commands brakes to
     rest within its braking distance, the supervisor restarts the process, the target is reached
     (the tracker's run stops at 21 s: its kill leaves no robot without commands). paper-s1 at
-    dt = 0.03 s: the same path in a third of the ticks (the kill is the point, not the period)."""
-    top = {"dt": 0.03} if victim != "tracker" else {"dt": 0.03, "t_max": 21.0}
+    dt = 0.03 s: the same path in a third of the ticks (the kill is the point, not the period).
+    Lockstep ticks on while the controller restarts (the robots braking, ~2 ms a tick): its
+    restart (~1 s, CVXPY's import and compile) costs ~15 s of sim time, hence t_max 90 s."""
+    top = {"dt": 0.03, "t_max": {"tracker": 21.0, "controller": 90.0}.get(victim, 45.0)}
     scene = scenario_variant(tmp_path, "paper-s1", **top)
     up = Up(str(scene), out=tmp_path / "run", ns=f"t-kill-{victim}")
     obs = None
