@@ -120,7 +120,7 @@ def _row(r: dict) -> str:
     return line
 
 
-REPEATS = 3  # lockstep pairs (with / without recorder) per `bench stack`
+REPEATS = 3  # lockstep rounds (with / without recorder, daqp) per `bench stack`
 SECURE_REPEATS = 5  # lockstep pairs (mesh / secure) per `bench secure`
 
 
@@ -161,7 +161,8 @@ def stack_records(quick: bool = False) -> list[dict]:
     records = []
     # Alternating pairs, median of each: one run varies by +-10 % and the recorder's cost is
     # about that size, so a single pair cannot tell it.
-    variants = [("lockstep", ()), ("lockstep-no-recorder", ("--no-record",))]
+    # and the card's controller (the default, cvxpy-param) against DAQP, the fast cross-check
+    variants = [("lockstep", ()), ("lockstep-no-recorder", ("--no-record",)), ("lockstep-daqp", ("--backend", "daqp"))]
     runs: dict[str, list[dict]] = {name: [] for name, _ in variants}
     for _ in range(1 if quick else REPEATS):
         for name, extra in variants:
@@ -171,6 +172,7 @@ def stack_records(quick: bool = False) -> list[dict]:
         s = ss[len(ss) // 2]  # the median run
         st = s["stack"]
         records.append({"name": f"paper-s1/{name}", "mode": "lockstep", "n_robots": s["n_robots"],
+                        "backend": s["backend"], "controller_tick_ms": s["controller"]["tick_ms"],
                         "lockstep_rtf": st["realtime_factor"], "wall_s": st["wall_s"], "t_end": s["t_end"],
                         "reached": s["reached"], "hops_ms": st.get("hops_ms"),
                         "lockstep_rtf_runs": [r["stack"]["realtime_factor"] for r in runs[name]],
@@ -181,8 +183,10 @@ def stack_records(quick: bool = False) -> list[dict]:
         if s.get("tick_timeline_ms"):
             records[-1]["tick_timeline_ms"] = s["tick_timeline_ms"]
         print(_stack_row(records[-1]), flush=True)
-    rec, bare = (statistics.median(runs[n][i]["stack"]["realtime_factor"] for i in range(len(runs[n])))
-                 for n, _ in variants)
+    rec, bare, daqp = (statistics.median(runs[n][i]["stack"]["realtime_factor"] for i in range(len(runs[n])))
+                       for n, _ in variants)
+    print(f"cvxpy-param (the default) against daqp: lockstep real-time factor median {rec:.2f} vs {daqp:.2f}",
+          flush=True)
     print(f"recorder cost: {100 * (1 - rec / bare):.1f} % of the lockstep real-time factor "
           f"(median {rec:.2f} vs {bare:.2f})", flush=True)
     s = run_stack(scenario, "--realtime")

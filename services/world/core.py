@@ -20,7 +20,7 @@ import pymunk
 import pymunk.batch as pb
 
 from common import messages
-from common.braking import brake
+from common.braking import ONBOARD_WATCHDOG_PERIODS, brake
 from common.scenario import Scenario
 from common.toml_fields import ConfigError
 from common.verdict import HoldRule
@@ -433,6 +433,21 @@ class Inputs:
                 self.end(f"target reached at t={self.hold.t_reached:.4g} s and held {self.hold_s:g} s")
             elif port == "halt" and m.kind == "halt":
                 self.end(f"halted by the supervisor: {m.detail}")
+
+    def present(self, k: int, now: float | None = None, period: float = 0.0,
+                periods: int = ONBOARD_WATCHDOG_PERIODS) -> np.ndarray:
+        """Which robots act on their actuation at tick k (the others brake: their onboard watchdog).
+
+        Lockstep (now None): the actuation of tick k itself. Realtime: one that came within
+        `periods` control periods of wall time *and* answers one of the last `periods` ticks
+        (a driver acts on its newest odometry, so its actuation's tick is the world's tick it
+        last heard). Arrival time alone would take a burst of old actuations, queued behind a
+        lost link and delivered when it heals, for fresh ones for `periods` periods: each is a
+        decision on a world long gone (two hosts with Linux's 200 ms RTO, 5 % loss and a 2 s
+        partition gave 31 violation ticks, 9 mm past D_min, with arrival time alone)."""
+        if now is None:
+            return self.tick >= k
+        return ((now - self.at) < periods * period) & (k - self.tick < periods)
 
     def end(self, why: str) -> None:
         if self.end_why is None:

@@ -16,7 +16,6 @@ import time
 
 import numpy as np
 
-from common.braking import ONBOARD_WATCHDOG_PERIODS
 from common.bus import Bus
 from common.dataflow import In, Node, Out, Ports, Role
 from common.messages import (
@@ -103,11 +102,11 @@ def main(argv: list[str] | None = None) -> int:
                 late = time.monotonic() - (t_wall0 + k * dt)
                 late_ticks, _ = late_ticks + int(late > 0.5 * dt), lateness.add(late * 1e3)
                 node.take_until(t_wall0 + (k + 1) * dt, take, done=inputs.over)
-                present = (time.monotonic() - inputs.at) < ONBOARD_WATCHDOG_PERIODS * dt
+                present = inputs.present(k, time.monotonic(), dt)
             else:
                 node.wait(k, "actuation", "status", deadline=time.monotonic() + args.deadline, take=take,
                           among=sent_to, done=inputs.over)
-                present = inputs.tick >= k
+                present = inputs.present(k)
             absent = n - int(np.count_nonzero(present))
             if absent and not args.realtime:  # a lockstep run is no longer reproducible from its seed
                 log.warning("event=robots_absent tick=%d robots=%s live=%s", k, np.flatnonzero(~present).tolist(),

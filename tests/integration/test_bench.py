@@ -21,12 +21,16 @@ def test_bench_stack_writes_the_fields_the_issue_asks_for(tmp_path):
                        cwd=ROOT, capture_output=True, text=True, timeout=380)
     assert r.returncode == 0, r.stderr[-2000:]
     records = {rec["name"]: rec for rec in json.loads(out.read_text())}
-    assert set(records) == {"paper-s1/lockstep", "paper-s1/lockstep-no-recorder", "paper-s1/realtime"}
+    assert set(records) == {"paper-s1/lockstep", "paper-s1/lockstep-no-recorder", "paper-s1/lockstep-daqp",
+                            "paper-s1/realtime"}
+    # the default controller (the card's) next to the fast cross-check, same bench
+    assert records["paper-s1/lockstep"]["backend"] == "cvxpy-param"
+    assert records["paper-s1/lockstep-daqp"]["backend"] == "daqp"
     for rec in records.values():
         assert {"name", "lockstep_rtf", "state_to_cmd_ms_p50", "state_to_cmd_ms_p99", "machine", "sched"} <= set(rec)
         assert rec["reached"] in (True, False) and rec["state_to_cmd_ms_p99"] >= rec["state_to_cmd_ms_p50"] > 0
         assert set(rec["sched"]) >= {"world", "controller", "tracker", "driver-0"}
-    for name in ("paper-s1/lockstep", "paper-s1/lockstep-no-recorder"):
+    for name in ("paper-s1/lockstep", "paper-s1/lockstep-no-recorder", "paper-s1/lockstep-daqp"):
         rec = records[name]
         assert rec["lockstep_rtf"] > 0 and len(rec["lockstep_rtf_runs"]) == 1
         assert set(rec["hops_ms"]) >= {"world->driver", "driver->controller", "controller->driver", "driver->world"}
@@ -38,6 +42,7 @@ def test_bench_stack_writes_the_fields_the_issue_asks_for(tmp_path):
     assert "tick_timeline_ms" not in records["paper-s1/lockstep-no-recorder"]
     assert "recorder" in records["paper-s1/lockstep"]["sched"]
     assert "recorder" not in records["paper-s1/lockstep-no-recorder"]["sched"]
+    assert "recorder" in records["paper-s1/lockstep-daqp"]["sched"]
     assert records["paper-s1/realtime"]["lockstep_rtf"] is None
     assert records["paper-s1/realtime"]["tick_start_late_ms"]["n"] > 0
     assert "tick start lateness" in r.stdout

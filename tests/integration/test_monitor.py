@@ -246,9 +246,11 @@ def test_monitor_as_a_stack_service_sees_the_whole_run(tmp_path):
     assert "event=stop frames=" in up.log("monitor"), up.log("monitor")
     got = verify(rrd)
     t = check_live_rrd(got, t_end=2.0)
-    assert t[0] < 0.2, t[:5]  # there from the first ticks: robots still at the start formation
-    np.testing.assert_allclose(got["/world/robots"]["Points2D:positions"][0], load_scenario(str(sc)).start.T,
-                               atol=0.05)
+    assert t[0] < 0.2, t[:5]  # there from the first ticks: robots still at the start formation,
+    # as far as they can have moved from rest by then (|u| <= alpha per axis: alpha t^2 / 2)
+    scene = load_scenario(str(sc))
+    reach = 0.5 * float(np.max(scene.alpha)) * t[0] ** 2 + 1e-3
+    np.testing.assert_allclose(got["/world/robots"]["Points2D:positions"][0], scene.start.T, atol=reach)
 
     from mcap.reader import make_reader
 

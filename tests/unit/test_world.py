@@ -478,3 +478,25 @@ def test_robots_hold_boundary_particles_and_do_not_collide_with_the_sheet():
     assert particle.filter.rejects_collision(particles[1].filter)
     assert not particle.filter.rejects_collision(obstacle.filter)
     assert not robot.filter.rejects_collision(obstacle.filter)
+
+
+def test_a_late_burst_of_old_actuations_is_not_taken_for_fresh_ones():
+    """Realtime: an actuation counts if it came within 3 periods *and* answers one of the last 3
+    ticks; lockstep: only tick k's own."""
+    from common.messages import Actuation
+    from services.world.core import Inputs
+
+    inputs, dt = Inputs(3, hold_s=1.0), 0.01
+    act = [("actuation", Actuation(tick=100, t=1.0, robot=0, u=[1.0, 0.0], braking=False)),
+           ("actuation", Actuation(tick=99, t=0.99, robot=1, u=[1.0, 0.0], braking=False))]
+    inputs.take(act, now=50.0)
+    # at tick 101, 5 ms later: robots 0 and 1 are fresh, robot 2 never sent anything
+    assert inputs.present(101, 50.005, dt).tolist() == [True, True, False]
+    assert inputs.present(102, 50.005, dt).tolist() == [True, False, False]  # robot 1's is 3 ticks old
+    # the link healed at tick 300: the queued actuation of tick 120 arrives now, but answers a
+    # world 180 ticks old: the robot brakes, as it does when nothing arrives at all
+    inputs.take([("actuation", Actuation(tick=120, t=1.2, robot=0, u=[1.0, 0.0], braking=False))], now=52.0)
+    assert inputs.present(300, 52.001, dt).tolist() == [False, False, False]
+    assert inputs.present(121, 52.001, dt)[0] and not inputs.present(121, 52.031, dt)[0]  # and 30 ms: stale
+    assert inputs.present(120).tolist() == [True, False, False]  # lockstep: tick 120's own
+    assert inputs.present(121).tolist() == [False, False, False]
