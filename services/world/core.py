@@ -443,8 +443,10 @@ class Inputs:
         (a driver acts on its newest odometry, so its actuation's tick is the world's tick it
         last heard). Arrival time alone would take a burst of old actuations, queued behind a
         lost link and delivered when it heals, for fresh ones for `periods` periods: each is a
-        decision on a world long gone (two hosts with Linux's 200 ms RTO, 5 % loss and a 2 s
-        partition gave 31 violation ticks, 9 mm past D_min, with arrival time alone)."""
+        decision on a world long gone. (It was the lead for the violations of two hosts with
+        Linux's 200 ms RTO, 5 % loss and a 2 s partition: 31 ticks, 9 mm past D_min, with
+        arrival time alone; with this rule two runs gave 0 and 97 ticks, 38 mm: not the cause,
+        issue 14's note.)"""
         if now is None:
             return self.tick >= k
         return ((now - self.at) < periods * period) & (k - self.tick < periods)
