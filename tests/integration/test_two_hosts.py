@@ -144,8 +144,12 @@ def test_realtime_over_two_hosts_rides_out_link_loss_and_a_partition(tmp_path):
     out = s["outage"]
     # every link across the veth was silent for the partition (the world<->driver loop too: it
     # goes through the base's router), and no more than a few seconds
+    # (upper bound: the link came back well inside the run. TCP backs off exponentially while the
+    # link is cut, so a stream may wait for its next retransmission up to about twice the cut, and
+    # longer when the RTT estimate grew under the loss and a loaded machine: 2.2-2.8 s alone, up
+    # to 9.3 s in one fresh-clone CI run of 2026-12-24, reached and no contact)
     for hop in ("world->driver", "driver->world", "driver->controller", "controller->driver"):
-        assert 2000 <= out["longest_gap_ms"][hop] < 6000, out
+        assert 2000 <= out["longest_gap_ms"][hop] < 15000, out
     # no command reached a driver, no actuation the world: both watchdogs braked
     assert out["onboard_brake_ticks"] > 0 and all(n > 100 for n in out["driver_braking_ticks"].values()), out
     assert out["tokens_lost"] == {}, out  # a 2 s cut is shorter than Zenoh's lease
