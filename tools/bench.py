@@ -83,7 +83,7 @@ def compile_ms(sc, prune: bool | None = None) -> dict[str, float]:
 
 def controller_records(quick: bool = False) -> list[dict]:
     from services.controller.core import Controller
-    from services.controller.prune import PrunedQP
+    from services.controller.prune import PRUNE_ABOVE_ROWS
 
     records = []
     scenes = [(name, load_scenario(name)) for name in ("paper-s1", "paper-s2")]
@@ -91,17 +91,17 @@ def controller_records(quick: bool = False) -> list[dict]:
     scenes += [(f"random-n{n}", parse_scenario(random_scenario(n, seed=n, t_max=0.5 if quick else 3.0),
                                                f"<random n={n}>")) for n in SCALING_N]
     for name, sc in scenes:
-        pruned = Controller(sc, backend="daqp").qp
+        rows = Controller(sc, backend="daqp", prune=False).rows.R
         # a scene whose controller prunes (prune.py: more than PRUNE_ABOVE_ROWS rows) also runs
         # unpruned, each backend's two runs back to back: the A/B of issue 16
-        prunes = (True, False) if isinstance(pruned, PrunedQP) else (None,)
+        prunes = (True, False) if rows > PRUNE_ABOVE_ROWS else (None,)
         for backend in BACKENDS:  # one scene's backends back to back: the host changes slowly
             for prune in prunes:
                 extra = compile_ms(sc, prune) if backend == "cvxpy-param" else {}
                 res = run_sim(sc, backend=backend, prune=prune)
                 if name.startswith("random"):
                     extra["ticks_with_active_rows"] = round(float(np.mean(res.trajectory["n_active"] > 0)), 3)
-                extra["rows"] = Controller(sc, backend="daqp", prune=False).rows.R
+                extra["rows"] = rows
                 if prune is not None:
                     extra["pruned"] = prune
                     if prune:

@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.controller.prune import PRUNE_ABOVE_ROWS, PrunedQP
-from services.controller.qp import CvxpyQP, DaqpQP
+# Each backend's module is imported when it is made: the supervisor and the CLI read the names
+# and the default without paying for scipy, CVXPY or DAQP (+87 ms on the supervisor's start).
+
+
+def _cvxpy(M: np.ndarray, alpha: np.ndarray, slack_weight: float):
+    from services.controller.qp import CvxpyQP
+
+    return CvxpyQP(M, alpha, slack_weight)
 
 
 def _cvxpy_param(M: np.ndarray, alpha: np.ndarray, slack_weight: float):
@@ -14,7 +20,13 @@ def _cvxpy_param(M: np.ndarray, alpha: np.ndarray, slack_weight: float):
     return CvxpyParamQP(M, alpha, slack_weight)
 
 
-BACKENDS = {"cvxpy": CvxpyQP, "cvxpy-param": _cvxpy_param, "daqp": DaqpQP}
+def _daqp(M: np.ndarray, alpha: np.ndarray, slack_weight: float):
+    from services.controller.qp import DaqpQP
+
+    return DaqpQP(M, alpha, slack_weight)
+
+
+BACKENDS = {"cvxpy": _cvxpy, "cvxpy-param": _cvxpy_param, "daqp": _daqp}
 DEFAULT_BACKEND = "cvxpy-param"  # the card's: CVXPY-parameterized, Clarabel-solved
 
 
@@ -26,6 +38,8 @@ COVER = {"cvxpy": 1.5, "cvxpy-param": 1.5, "daqp": 1.0}
 def make_backend(name: str, M: np.ndarray, alpha: np.ndarray, slack_weight: float, prune: bool | None = None):
     """The backend `name` for the rows M; prune: solve only the rows that can bind each tick
     (prune.py; None: when there are more than PRUNE_ABOVE_ROWS rows)."""
+    from services.controller.prune import PRUNE_ABOVE_ROWS, PrunedQP
+
     try:
         cls = BACKENDS[name]
     except KeyError:

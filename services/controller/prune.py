@@ -4,8 +4,8 @@ Every row is A_r u <= b_r with u inside the box |u| <= alpha (hard, and a pinned
 bounds lie inside it). Over the box, A_r u is at most reach_r = sum_k |A_rk| alpha_k, so a
 row with b_r >= reach_r holds for every u the QP may choose: it can never be active, and
 dropping it leaves the same feasible set, hence the same solution (the relaxed problem's
-too: its slack there is 0). That is the whole test, exact, per tick, at O(R N) — no
-horizon or speed guess. What it drops at N = 50 (random-n50 of tools/bench.py, a 12 s run):
+too: its slack there is 0). That is the whole test, exact, per tick, in O(R) (`reach`) —
+no horizon or speed guess. What it drops at N = 50 (random-n50 of tools/bench.py, a 12 s run):
 2750 rows, 135 needed a tick on average (185 at most). Far pairs are never near D_min,
 near pairs never near D_max, an obstacle far from a robot is not its problem.
 
@@ -13,7 +13,8 @@ A backend is built for a row *set*; its set must cover the rows needed this tick
 is chosen wider than needed (`cover`: rows with b_r < cover * reach_r), so it lasts: on
 that run, cover 1.5 kept 393 rows (14 %) and needed 5 sets in 1200 ticks; cover 1 (the
 exact set) changes 70 times. DAQP's set-up is cheap, so it takes the exact set; CVXPY's
-compile is not (~60-400 ms per new set, cached: qp_param), so it takes the wider one.
+compile is not (20-90 ms per new set at N = 20-50, cached: qp_param), so it takes the
+wider one.
 Backends are kept per set (`keep_sets`, least recently used dropped).
 
 A lockstep run stays deterministic: the sets are a function of the states alone.
@@ -41,7 +42,6 @@ class PrunedQP:
         if cover < 1.0:
             raise ValueError(f"cover must be >= 1 (a set must hold every row needed), got {cover}")
         self.make, self.M, self.cover, self.keep_sets = make, np.asarray(M, float), float(cover), keep_sets
-        self.box = np.concatenate((alpha, alpha)).astype(float)
         self.R = len(self.M)
         # A = [c_x M, c_y M] row by row (qp.py), so sum_k |A_rk| alpha_k = (|c_x| + |c_y|) (|M| alpha)_r:
         # O(R) a tick instead of O(R N) (at N = 50, 0.12 -> 0.02 ms)
@@ -49,7 +49,6 @@ class PrunedQP:
         self._sets: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, object]] = OrderedDict()
         self._cur: tuple[np.ndarray, np.ndarray, object] | None = None  # (mask, rows, backend)
         self._bounds: tuple = (None, None)
-        self.name = None
         # what pruning did: solves, rows needed and solved (sums over them), sets built
         self.stats = {"solves": 0, "rows_needed": 0, "rows_solved": 0, "sets_built": 0}
 
@@ -83,7 +82,6 @@ class PrunedQP:
                     self._sets.popitem(last=False)
             cur = self._cur = self._sets[key]
             cur[2].set_bounds(*self._bounds)
-            self.name = getattr(cur[2], "name", None)
         self.stats["rows_solved"] += len(cur[1])
         return cur[1], cur[2]
 
