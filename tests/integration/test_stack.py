@@ -97,8 +97,11 @@ def test_kill_9_mid_run(tmp_path, victim):
     (the tracker's run stops at 21 s: its kill leaves no robot without commands). paper-s1 at
     dt = 0.03 s: the same path in a third of the ticks (the kill is the point, not the period).
     Lockstep ticks on while the controller restarts (the robots braking, ~2 ms a tick): its
-    restart (~1 s, CVXPY's import and compile) costs ~15 s of sim time, hence t_max 90 s."""
-    top = {"dt": 0.03, "t_max": {"tracker": 21.0, "controller": 90.0}.get(victim, 45.0)}
+    restart (~1 s, CVXPY's import and compile) costs ~15 s of sim time, hence t_max 90 s.
+    The tracker's run keeps dt = 0.01 s: at 0.03 s its 16 s after the kill took 1.1 s of wall
+    time on a fast machine (CI), and the run ended before the restart (0.5-1 s after the exit)."""
+    top = {"dt": 0.01 if victim == "tracker" else 0.03,
+           "t_max": {"tracker": 21.0, "controller": 90.0}.get(victim, 45.0)}
     scene = scenario_variant(tmp_path, "paper-s1", **top)
     up = Up(str(scene), out=tmp_path / "run", ns=f"t-kill-{victim}")
     obs = None
