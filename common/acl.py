@@ -21,14 +21,16 @@ Measured on zenoh 1.10 (one router, clients with usrpwd; tests/unit/test_acl.py)
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Literal
 
 from common.dataflow import Ports
 from common.topics import RECORDER, ROBOT_TOPICS, SUPERVISOR, Topics
 
-Verb = Literal["put", "sub", "answer"]  # answer: declare a queryable there
+# answer: declare a queryable there; speak: hold the liveliness token (and handshake subscriber)
+# of that name (a host of several robots speaks as each robot's driver-<i>; default: its own)
+Verb = Literal["put", "sub", "answer", "speak"]
 ADMIN = "admin"  # flexform faults: the fault policy; a new target
 MONITOR = "monitor"
 
@@ -59,25 +61,35 @@ def _expr(T: Topics, topic: str, robot: int | None) -> str:
     return make(robot) if topic in ROBOT_TOPICS else make()
 
 
-def grants(ns: str, ports: Iterable[Ports], n: int, extra: Iterable[str] = (SUPERVISOR, ADMIN, MONITOR)) -> list[Grant]:
-    """Every (identity, put | sub, key expression) of a stack: its processes' ports (a per-robot
-    process one identity per robot, its ``own`` ports on that robot's keys only), the side
-    table, and the ``extra`` identities outside the stack's processes."""
+def grants(ns: str, ports: Iterable[Ports], n: int, extra: Iterable[str] = (SUPERVISOR, ADMIN, MONITOR),
+           hosts: Mapping[str, Iterable[tuple[str, tuple[int, ...]]]] | None = None) -> list[Grant]:
+    """Every (identity, put | sub | answer | speak, key expression or name) of a stack: its
+    processes' ports (a per-robot process one identity per robot, its ``own`` ports on that
+    robot's keys only), the side table, and the ``extra`` identities outside the stack's
+    processes. ``hosts``: per per-robot service, its processes as (name, robots) when one
+    serves several (deploy.stack.ProcessSpec.groups): that name is the identity, with the keys
+    of its robots only, speaking as each of them."""
     T = Topics(ns)
     out: set[Grant] = set()
     names: list[str] = []
     for p in ports:
-        for robot in (range(n) if p.per_robot else [None]):
-            who = p.name(robot)
+        groups = (hosts or {}).get(p.service)
+        if groups is None:
+            groups = [(p.name(i), (i,)) for i in range(n)] if p.per_robot else [(p.name(None), (None,))]
+        for who, robots in groups:
             names.append(who)
-            for port in p.inputs.values():
-                out.add(Grant(who, "sub", _expr(T, port.topic, robot if port.own else None)))
-            for port in p.outputs.values():
-                out.add(Grant(who, "put", _expr(T, port.topic, robot if port.own else None)))
+            for robot in robots:
+                for port in p.inputs.values():
+                    out.add(Grant(who, "sub", _expr(T, port.topic, robot if port.own else None)))
+                for port in p.outputs.values():
+                    out.add(Grant(who, "put", _expr(T, port.topic, robot if port.own else None)))
+                out.add(Grant(who, "speak", p.name(robot)))
     names += [x for x in extra if x not in names]
     for who in names:
         for verb, topics in (*SIDE[None].items(), *SIDE.get(who, {}).items()):
             out |= {Grant(who, verb, _expr(T, t, None)) for t in topics}
+    speaking = {g.identity for g in out if g.verb == "speak"}
+    out |= {Grant(who, "speak", who) for who in names if who not in speaking}  # its own name
     return sorted(out)
 
 
@@ -102,7 +114,7 @@ def access_control(ns: str, grants_: Iterable[Grant], by: Literal["usernames", "
     T = Topics(ns)
     by_identity: dict[str, dict[Verb, list[str]]] = {}
     for g in grants_:
-        by_identity.setdefault(g.identity, {"put": [], "sub": [], "answer": []})[g.verb].append(g.key)
+        by_identity.setdefault(g.identity, {"put": [], "sub": [], "answer": [], "speak": []})[g.verb].append(g.key)
     # every identity: hear subscriber declarations (see the module docstring), watch presence
     rules = [_rule("hear-subscribers", "egress", ["declare_subscriber"], [T.all(), T.hello()]),
              _rule("watch-presence", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [T.alive()]),
@@ -110,8 +122,9 @@ def access_control(ns: str, grants_: Iterable[Grant], by: Literal["usernames", "
     subjects, policies = [], []
     for who, verbs in sorted(by_identity.items()):
         own = [f"{who}:token", f"{who}:hello"]
-        rules += [_rule(f"{who}:token", "ingress", ["liveliness_token"], [T.alive(who)]),
-                  _rule(f"{who}:hello", "ingress", ["declare_subscriber"], [T.hello(who)])]
+        speaks = sorted(verbs["speak"]) or [who]
+        rules += [_rule(f"{who}:token", "ingress", ["liveliness_token"], [T.alive(x) for x in speaks]),
+                  _rule(f"{who}:hello", "ingress", ["declare_subscriber"], [T.hello(x) for x in speaks])]
         if verbs["put"]:
             rules.append(_rule(f"{who}:put", "ingress", ["put", "delete"], sorted(verbs["put"])))
             own.append(f"{who}:put")

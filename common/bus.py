@@ -359,14 +359,19 @@ class Bus:
     def __init__(self, service: str, ns: str, *, profile: str | os.PathLike | None = None,
                  connect: Iterable[str] | None = None, listen: Iterable[str] | None = None,
                  mode: str | None = None, fault_layer: bool = True, identity: str | None = None,
-                 credentials: str | os.PathLike | None = None, keys: str | os.PathLike | None = None):
+                 credentials: str | os.PathLike | None = None, keys: str | os.PathLike | None = None,
+                 speaks_as: Iterable[str] | None = None):
         """mode: lockstep|realtime (default FLEXFORM_MODE; unset = the clock decides, see now()).
+        speaks_as: the names this process is on the bus (its liveliness tokens and handshake
+        subscribers; default [service]): a host of several robots speaks as each robot's
+        driver-<i>, so the others see what K single drivers would show them.
         fault_layer=False: no faults at all, no admin/faults subscription (observers).
         credentials (default FLEXFORM_CREDENTIALS): a secure run's credentials file; the session
         logs in to the router as ``identity`` (default the service) with its password there.
         keys (default FLEXFORM_KEYS): an mTLS run's key folder; the session presents
         ``identity``'s certificate (common.keys)."""
         self.service = validate_service(service)
+        self.speaks_as = tuple(validate_service(x) for x in speaks_as) if speaks_as else (self.service,)
         self.topics = Topics(ns)
         self.ns = ns
         self.mode = mode or os.environ.get(ENV_MODE) or None
@@ -396,8 +401,8 @@ class Bus:
         self._watches: list[AliveWatch] = []
         self._pubs: list[Publisher] = []
         self._answerers: list[Answerer] = []
-        self._token = None
-        self._hello = None  # the handshake subscriber (hello)
+        self._token = None  # the liveliness tokens, one per speaks_as name, once announced
+        self._hello = None  # the handshake subscribers (hello), one per speaks_as name
         self._hello_pubs: list = []  # and publishers (wait_heard_by)
         self._closed = False
         self._session_closed = False
@@ -499,7 +504,8 @@ class Bus:
         whose publisher on hello/<service> matches it knows every subscription declared before
         it has reached that peer (``wait_heard_by``)."""
         if self._hello is None:
-            self._hello = self.session.declare_subscriber(self.topics.hello(self.service), callback(_ignore))
+            self._hello = [self.session.declare_subscriber(self.topics.hello(x), callback(_ignore))
+                           for x in self.speaks_as]
 
     def wait_heard_by(self, services: Iterable[str], timeout: float) -> list[str]:
         """Wait until each service's hello subscriber matches a publisher of ours (its subscriptions
@@ -515,9 +521,10 @@ class Bus:
             time.sleep(0.002)
 
     def announce(self) -> None:
-        """Declare alive/<service>. Done after the subscriptions so "alive" implies "listening"."""
+        """Declare alive/<name> for each speaks_as name. Done after the subscriptions so "alive"
+        implies "listening"."""
         if self._token is None:
-            self._token = self.session.liveliness().declare_token(self.topics.alive(self.service))
+            self._token = [self.session.liveliness().declare_token(self.topics.alive(x)) for x in self.speaks_as]
 
     def _own(self, key: str) -> str:
         if not key.startswith(self.topics.prefix + "/"):
@@ -734,8 +741,8 @@ class Bus:
                 write_ledger(run_dir, self.service, self.published())
             except OSError as e:  # the run's account will say this process's counts are unknown
                 log.warning("service=%s event=ledger_failed error=%s", self.service, e)
-        for obj in [*self._subs, self._admin, *self._watches, *self._pubs, *self._answerers, self._hello,
-                    *self._hello_pubs, self._token]:
+        for obj in [*self._subs, self._admin, *self._watches, *self._pubs, *self._answerers, *(self._hello or ()),
+                    *self._hello_pubs, *(self._token or ())]:
             try:
                 if obj is not None:
                     obj.undeclare()

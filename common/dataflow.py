@@ -85,12 +85,12 @@ class Ports:
         return robot_service(self.service, robot) if self.per_robot else self.service
 
 
-def _keys(topics, topic: str, own: bool, robot: int | None, n: int) -> list[tuple[int | None, str]]:
+def _keys(topics, topic: str, own: bool, robots: tuple[int, ...], n: int) -> list[tuple[int | None, str]]:
     """(robot index or None, key) of one port."""
     make = getattr(topics, topic)
     if topic not in ROBOT_TOPICS:
         return [(None, make())]
-    return [(robot, make(robot))] if own else [(i, make(i)) for i in range(n)]
+    return [(i, make(i)) for i in (robots if own else range(n))]
 
 
 def _owner(port: In, robot: int | None) -> str:
@@ -104,31 +104,41 @@ class Node:
     per hop from each TICK input's owner (``hops``), and <run>/stats/<name>.json (``stats``).
     """
 
-    def __init__(self, ports: Ports, bus, *, n: int, robot: int | None = None, realtime: bool = False):
-        self.ports, self.bus, self.n, self.robot = ports, bus, n, robot
-        self.name, self.realtime = ports.name(robot), realtime
+    def __init__(self, ports: Ports, bus, *, n: int, robot: int | None = None,
+                 robots: Iterable[int] | None = None, realtime: bool = False):
+        """robot: a per-robot process's robot; robots: a host's (several; its ``own`` ports
+        then have one subscription per robot, none a waker, and its name is the bus's)."""
+        host = robots is not None
+        robots = tuple(robots) if host else (() if robot is None else (robot,))
+        self.ports, self.bus, self.n, self.robot, self.robots = ports, bus, n, robot, robots
+        self.name, self.realtime = (bus.service if host else ports.name(robot)), realtime
         bus.install_signal_handlers()
         T = bus.topics
         self.hops, self.stats_file = Hops(), StatsFile(self.name)
         self.sub: dict[str, object] = {}
+        self._subs_of: dict[str, list] = {}  # port -> its subscriptions (a host's own port: one per robot)
         self._needs: dict[str, list[tuple[str, str]]] = {}  # TICK port -> [(key, owner)]
         self._port_of: dict[str, tuple[str, str | None]] = {}  # key -> (port, hop name)
         for name, p in ports.inputs.items():
             if p.topic == "all":
                 continue  # an observer of everything takes its samples its own way (the recorder)
-            keys = _keys(T, p.topic, p.own, robot, n)
+            keys = _keys(T, p.topic, p.own, robots, n)
             hop = f"{p.owner}->{ports.service}" if p.owner else None
             self._port_of.update({key: (name, hop) for _, key in keys})
-            expr = getattr(T, p.topic)(robot if p.own else None) if p.topic in ROBOT_TOPICS else keys[0][1]
-            wake = p.wake is True or (p.wake == "lockstep" and not realtime)
-            self.sub[name] = bus.subscribe(expr, p.msg, latest_only=p.role is Role.LATEST, n_robots=n,
-                                           capacity=p.capacity, wake=wake)
+            if p.topic not in ROBOT_TOPICS:
+                exprs = [keys[0][1]]
+            else:
+                exprs = [key for _, key in keys] if p.own else [getattr(T, p.topic)(None)]
+            wake = (p.wake is True or (p.wake == "lockstep" and not realtime)) and len(exprs) == 1
+            self._subs_of[name] = [bus.subscribe(e, p.msg, latest_only=p.role is Role.LATEST, n_robots=n,
+                                                 capacity=p.capacity, wake=wake) for e in exprs]
+            self.sub[name] = self._subs_of[name][0]
             if p.role is Role.TICK:
                 self._needs[name] = [(key, _owner(p, i)) for i, key in keys]
         self._pub: dict[str, dict[int | None, object]] = {}
         for name, p in ports.outputs.items():
             self._pub[name] = {i: bus.publisher(key, p.msg, reliable=p.reliable)
-                               for i, key in _keys(T, p.topic, p.own, robot, n)}
+                               for i, key in _keys(T, p.topic, p.own, robots, n)}
         # one presence watch per owner pattern (driver-*, controller, ...)
         patterns = {f"{p.owner}-*" if (p.topic in ROBOT_TOPICS and not p.own) else p.owner
                     for p in ports.inputs.values() if p.role is Role.TICK}
@@ -204,9 +214,17 @@ class Node:
         """(port, message) of what is deliverable, waiting up to timeout s (``Bus.recv``); via:
         only that input's (the others wait in their inboxes); sleep_in: the waker input whose
         channel the loop sleeps in (the one it waits for; default the first waker)."""
-        if via:
+        if via and len(self._subs_of[via]) == 1:
             return self._ports(self.sub[via].recv(timeout=timeout))
+        if via:
+            return self._ports(self.bus._wait(lambda: self._poll_via(via), timeout, presence=False))
         return self._ports(self.bus.recv(timeout=timeout, sleep_in=self.sub[sleep_in] if sleep_in else None))
+
+    def _poll_via(self, via: str) -> list:
+        out = [d for sub in self._subs_of[via] for d in sub.poll()]
+        if len(out) > 1:
+            out.sort(key=lambda d: d.msg.tick)
+        return out
 
     def waiting_for(self, tick: int, *ports: str) -> str | None:
         """The first of ports (none given: every TICK input, in declared order) with a message
@@ -215,7 +233,7 @@ class Node:
         return next((p for p in ports or self._needs if self.missing(tick, p)), None)
 
     def poll(self, via: str | None = None) -> list[tuple[str, object]]:
-        return self._ports((self.sub[via] if via else self.bus).poll())
+        return self._ports(self._poll_via(via) if via else self.bus.poll())
 
     def stats(self, build: Callable[[], dict], force: bool = False) -> None:
         """<run>/stats/<name>.json: build()'s counters and the bus's, at most once a second."""

@@ -77,5 +77,6 @@ def stack_grants(stack: Stack, ns: str, n: int, observers: tuple[str, ...] = ())
     from common.acl import ADMIN, MONITOR, grants
     from common.topics import SUPERVISOR
 
-    ports = [p for p in (ports_of(sp.module) for sp in stack.processes) if p is not None]
-    return grants(ns, ports, n, extra=(SUPERVISOR, ADMIN, MONITOR, *observers))
+    specs = [(sp, p) for sp in stack.processes if (p := ports_of(sp.module)) is not None]
+    hosts = {p.service: sp.groups(n) for sp, p in specs if p.per_robot and sp.robots_per_process > 1}
+    return grants(ns, [p for _, p in specs], n, extra=(SUPERVISOR, ADMIN, MONITOR, *observers), hosts=hosts)

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.toml_fields import ConfigError, _Reader, read_toml
+from common.topics import robot_service
 
 STACK_DIR = Path(__file__).resolve().parent / "stacks"
 
@@ -21,7 +22,8 @@ SECURITY = ("none", "usrpwd", "mtls")
 
 @dataclass(frozen=True)
 class ProcessSpec:
-    """One service of a stack; count = "robots" starts one per robot (name-<i>, --robot i)."""
+    """One service of a stack; count = "robots" starts one per robot (name-<i>, --robot i), or
+    with robots_per_process = K one per K robots (a host: <name>s-<a>-<b>, --robots a,..,b)."""
 
     name: str
     module: str
@@ -34,6 +36,22 @@ class ProcessSpec:
     required: bool = False  # the run cannot go on without it (the world: it is the clock)
     wait: bool = True  # the world waits for its token before tick 0 (false: an observer, e.g. a monitor)
     rt_priority: int = 0  # 1..99: run under SCHED_RR at this priority (where the OS allows); 0: normal
+    robots_per_process: int = 1  # count = "robots": robots one process serves
+
+    def groups(self, n: int) -> list[tuple[str, tuple[int, ...]]]:
+        """(process name, its robots) of each process this spec starts for n robots: one per
+        robot named <name>-<i> (robots_per_process 1), else hosts of K consecutive robots named
+        <name>s-<first>-<last> (each robot keeps its own name, <name>-<i>, on the bus)."""
+        if not self.per_robot:
+            return [(self.name, ())]
+        k = self.robots_per_process
+        if k == 1:
+            return [(robot_service(self.name, i), (i,)) for i in range(n)]
+        return [(f"{self.name}s-{a}-{min(a + k, n) - 1}", tuple(range(a, min(a + k, n)))) for a in range(0, n, k)]
+
+    def bus_names(self, n: int) -> list[str]:
+        """The names this spec's processes speak as on the bus (tokens): <name>-<i> per robot."""
+        return [robot_service(self.name, i) for i in range(n)] if self.per_robot else [self.name]
 
 
 @dataclass(frozen=True)
@@ -117,8 +135,12 @@ def parse_stack(data: dict, source: str, scenario: str | None = None) -> Stack:
         count = pr.get("count", 1)
         if count not in (1, "robots"):
             raise pr.fail("count", f"expected 1 or \"robots\", got {count!r}")
+        per_process = pr.num("robots_per_process", 1, lo=1, integer=True)
+        if per_process != 1 and count != "robots":
+            raise pr.fail("robots_per_process", 'only a process with count = "robots" serves several robots')
         specs.append(ProcessSpec(
             name=pname, module=module, args=tuple(args), per_robot=count == "robots",
+            robots_per_process=int(per_process),
             restart=pr.choice("restart", RESTART_POLICIES, "on-failure"),
             max_restarts=pr.num("max_restarts", 3, lo=0, integer=True),
             backoff_s=pr.num("backoff_s", 0.5, lo=0.0),

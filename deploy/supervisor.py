@@ -81,6 +81,10 @@ class Child:
     restarts: int = 0
     next_start: float = 0.0  # monotonic time of a pending restart
     pids: list[int] = field(default_factory=list)
+    tokens: list[str] = field(default_factory=list)  # its liveliness names (default: [name])
+
+    def __post_init__(self):
+        self.tokens = self.tokens or [self.name]
 
     def start(self, env: dict) -> str:
         """Spawn it; returns its scheduling ("normal", "rr:<p>" or why not)."""
@@ -124,33 +128,35 @@ class Supervisor:
         self.children: list[Child] = []
         extra_args = extra_args or {}
 
-        def names(spec: ProcessSpec) -> list[str]:
-            return [robot_service(spec.name, i) for i in range(scenario.n)] if spec.per_robot else [spec.name]
-
         heard_by = consumers(stack, scenario.n)  # the start-up handshake (common.dataflow.Node.announce)
 
         # The world waits for every participant before tick 0, also those started elsewhere
         # (--only: a real driver or tracker brought up by hand must come up in time), and for
         # observers outside the stack (up --wait-for: a `flexform monitor --connect` started
         # first), which must also have heard the world: tick 0's truth reaches them.
-        participants = [n for sp in stack.processes if sp.wait and sp.name != WORLD for n in names(sp)]
+        participants = [n for sp in stack.processes if sp.wait and sp.name != WORLD for n in sp.bus_names(scenario.n)]
         participants += [o for o in observers if o not in participants]
         heard_by[WORLD] = list(dict.fromkeys([*heard_by.get(WORLD, []), *observers]))
         self.elsewhere: list[str] = []  # --only: the services another host (or a hand) starts
         for spec in stack.processes:
-            for i, name in enumerate(names(spec)):
+            for name, robots in spec.groups(scenario.n):
+                # what it speaks as on the bus: its own name, or (per robot) each robot's
+                tokens = [robot_service(spec.name, i) for i in robots] if spec.per_robot else [name]
                 if only is not None and spec.name not in only and name not in only:
-                    self.elsewhere.append(name)
+                    self.elsewhere += tokens
                     continue
                 argv = [sys.executable, "-m", spec.module, *common, *spec.args, *extra_args.get(spec.name, [])]
-                if spec.per_robot:
-                    argv += ["--robot", str(i)]
-                if heard_by.get(name):
-                    argv += ["--consumers", ",".join(heard_by[name])]
+                if spec.per_robot and spec.robots_per_process == 1:
+                    argv += ["--robot", str(robots[0])]
+                elif spec.per_robot:
+                    argv += ["--robots", ",".join(map(str, robots)), "--name", name]
+                heard = list(dict.fromkeys(c for t in tokens for c in heard_by.get(t, [])))
+                if heard:
+                    argv += ["--consumers", ",".join(heard)]
                 if spec.name == WORLD:
                     argv += ["--wait-for", ",".join(participants), "--ready-timeout", str(stack.readiness_timeout),
                              "--hold", repr(stack.hold_reached_s)]
-                self.children.append(Child(spec, name, argv, run_dir / "logs" / f"{name}.log"))
+                self.children.append(Child(spec, name, argv, run_dir / "logs" / f"{name}.log", tokens=tokens))
         self.secure = stack.security != "none" or join is not None
         self.router = self._router(common, observers) if self.secure and join is None else None
         if join is not None:  # the joined run's router, and its credentials or key folder
@@ -403,7 +409,7 @@ class Supervisor:
             sched = c.start(self.env)
             self.say(f"event=spawn service={c.name} pid={c.proc.pid} sched={sched!r}")
         for c in self.children:
-            while c.name not in alive.alive:
+            while not set(c.tokens) <= alive.alive:
                 if self.interrupted or not c.running or time.monotonic() > deadline:
                     why = "interrupted" if self.interrupted else (
                         f"exited with code {c.proc.poll()}" if not c.running else "not ready in time")

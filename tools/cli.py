@@ -86,6 +86,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     procs = list(stack.processes)
     if args.no_record:
         procs = [sp for sp in procs if sp.module != "services.recorder"]
+    if args.robots_per_process is not None:
+        procs = [replace(sp, robots_per_process=args.robots_per_process) if sp.per_robot else sp for sp in procs]
     if args.monitor and not any(sp.name == "monitor" for sp in procs):
         procs.append(ProcessSpec(name="monitor", module="tools.monitor", args=("--spawn",), restart="never",
                                  wait=False))
@@ -97,7 +99,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     only = None
     if args.only:
         only = {x.strip() for x in args.only.split(",") if x.strip()}
-        known = {sp.name for sp in procs} | {f"{sp.name}-{i}" for sp in procs if sp.per_robot for i in range(sc.n)}
+        known = {name for sp in procs for name, _ in sp.groups(sc.n)} | {sp.name for sp in procs}
         unknown = sorted(only - known)
         if unknown:
             raise ConfigError(stack.source, "--only", f"unknown service {unknown[0]!r}; expected one of {sorted(known)}")
@@ -304,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--keys", metavar="DIR", help="like --secure, with mTLS: each service presents its "
                                                  "certificate from DIR (flexform keys init DIR)")
     u.add_argument("--no-record", action="store_true", help="do not run the MCAP recorder")
+    u.add_argument("--robots-per-process", type=positive_int, metavar="K",
+                   help="each per-robot process (the drivers) serves K robots (the stack file's robots_per_process)")
     u.add_argument("--monitor", action="store_true", help="also run the Rerun monitor (flexform monitor --spawn)")
     u.add_argument("--only", metavar="S,..", help="start only these services (others are brought up elsewhere)")
     u.add_argument("--join", metavar="DIR",

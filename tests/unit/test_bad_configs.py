@@ -70,6 +70,9 @@ STACKS = [
     ("bad_count", 'count = "robots"', "count = 3", "count"),
     ("rt_priority_above_99", "rt_priority = 10", "rt_priority = 100", "rt_priority"),
     ("rt_priority_not_a_number", "rt_priority = 10", 'rt_priority = "high"', "rt_priority"),
+    ("zero_robots_per_process", 'count = "robots"', 'count = "robots"\nrobots_per_process = 0', "robots_per_process"),
+    ("robots_per_process_without_count", 'name = "tracker"', 'name = "tracker"\nrobots_per_process = 2',
+     "robots_per_process"),
 ]
 STACKS = [(name, edit(STACK, (old, new)), f"process[{process_index(STACK, old)}].{fld}")
           for name, old, new, fld in STACKS]

@@ -1,0 +1,49 @@
+"""Driver hosts in the stack file and the access-control table (robots_per_process = K)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from common.acl import access_control, grants, may
+from common.topics import Topics
+from deploy.graph import ports_of, stack_grants
+from deploy.stack import STACK_DIR, load_stack
+
+NS = "t-hosts"
+T = Topics(NS)
+
+
+def driver_spec(k: int):
+    stack = load_stack(STACK_DIR / "default.toml")
+    return stack, replace(next(sp for sp in stack.processes if sp.per_robot), robots_per_process=k)
+
+
+def test_groups_name_each_host_by_its_robots():
+    _, one = driver_spec(1)
+    assert one.groups(3) == [("driver-0", (0,)), ("driver-1", (1,)), ("driver-2", (2,))]
+    _, five = driver_spec(5)
+    assert five.groups(12) == [("drivers-0-4", (0, 1, 2, 3, 4)), ("drivers-5-9", (5, 6, 7, 8, 9)),
+                               ("drivers-10-11", (10, 11))]
+    assert five.groups(3) == [("drivers-0-2", (0, 1, 2))]
+    assert five.bus_names(3) == ["driver-0", "driver-1", "driver-2"]  # what the others see
+
+
+def test_a_host_may_put_only_its_robots_keys_and_speak_only_as_them():
+    stack, spec = driver_spec(3)
+    stack = replace(stack, processes=tuple(spec if sp.per_robot else sp for sp in stack.processes))
+    table = stack_grants(stack, NS, 6)
+    who = {g.identity for g in table}
+    assert {"drivers-0-2", "drivers-3-5"} <= who and not any(w.startswith("driver-") for w in who)
+    for i in range(6):
+        host = "drivers-0-2" if i < 3 else "drivers-3-5"
+        other = "drivers-3-5" if i < 3 else "drivers-0-2"
+        assert may(table, host, "put", T.state(i)) and may(table, host, "put", T.actuation(i))
+        assert not may(table, other, "put", T.state(i)) and not may(table, other, "sub", T.cmd(i))
+        assert may(table, host, "speak", f"driver-{i}") and not may(table, other, "speak", f"driver-{i}")
+    acl = access_control(NS, table, by="usernames")
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert rules["drivers-3-5:token"]["key_exprs"] == [T.alive(f"driver-{i}") for i in (3, 4, 5)]
+    assert rules["controller:token"]["key_exprs"] == [T.alive("controller")]
+    # one per robot, as before: each driver-<i> its own name
+    plain = grants(NS, [ports_of(sp.module) for sp in load_stack(STACK_DIR / "default.toml").processes], 2)
+    assert may(plain, "driver-1", "speak", "driver-1") and not may(plain, "driver-1", "speak", "driver-0")
