@@ -38,6 +38,7 @@ bench: $(STAMP)
 	@$(BIN)/flexform bench controller --wait-idle 1 --json docs/bench-controller.json
 	@$(BIN)/flexform bench stack --wait-idle 1 --json docs/bench-stack.json
 	@$(BIN)/flexform bench secure --wait-idle 1 --json docs/bench-secure.json
+	@$(BIN)/flexform bench scale --wait-idle 1 --json docs/bench-scale.json
 
 lint: $(STAMP)
 	@$(BIN)/ruff check .

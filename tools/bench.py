@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import platform
+import re
 import statistics
 import time
 from pathlib import Path
@@ -137,8 +138,9 @@ def scheduling(summary: dict) -> dict[str, str | None]:
     return {name: svc.get("sched") for name, svc in summary["stack"]["services"].items()}
 
 
-def run_stack(scenario: str, *extra: str) -> dict:
-    """One `flexform up` in a fresh run folder; returns its summary."""
+def run_stack(scenario: str, *extra: str, timeline: bool = True) -> dict:
+    """One `flexform up` in a fresh run folder; returns its summary (with the tick timeline of a
+    recorded lockstep run, unless timeline=False)."""
     import subprocess
     import sys
     import tempfile
@@ -148,7 +150,7 @@ def run_stack(scenario: str, *extra: str) -> dict:
         subprocess.run([sys.executable, "-m", "tools.cli", "up", scenario, "--out", str(out), "--quiet", *extra],
                        check=False, capture_output=True, timeout=900)
         summary = json.loads((out / "summary.json").read_text())
-        if "--no-record" not in extra and "--realtime" not in extra:
+        if timeline and "--no-record" not in extra and "--realtime" not in extra:
             from tools.timeline import tick_phases
 
             summary["tick_timeline_ms"] = tick_phases(out)  # where the tick's wall time goes
@@ -233,6 +235,64 @@ def secure_records(quick: bool = False) -> list[dict]:
     return records
 
 
+# `bench scale`: (scenario, mode, robots per driver process, extra `up` options). Realtime N = 20
+# runs DAQP: cvxpy-param compiles a new pruned row set in 20-90 ms (docs/benchmarks.md).
+SCALE = (("paper-s1", "lockstep", 1, ()), ("paper-s1", "realtime", 1, ()),
+         ("grid-20", "lockstep", 1, ()), ("grid-20", "lockstep", 5, ()),
+         ("grid-20", "realtime", 5, ("--backend", "daqp")), ("grid-20", "realtime", 10, ("--backend", "daqp")),
+         ("grid-50", "lockstep", 10, ()), ("grid-50", "lockstep", 10, ("--backend", "daqp")))
+SCALE_QUICK = (("paper-s1-short", "lockstep", 1, ()), ("paper-s1-short", "lockstep", 2, ()),
+               ("paper-s1-short", "realtime", 2, ()))
+
+
+def process_kind(name: str) -> str:
+    """driver-3 and drivers-0-4 -> driver; world -> world."""
+    return re.sub(r"s?(-\d+)+$", "", name)
+
+
+def cpu_by_kind(summary: dict) -> dict[str, float]:
+    """CPU ms per control tick summed over the processes of each kind (all drivers together)."""
+    out: dict[str, float] = {}
+    for name, ms in cpu_per_tick(summary).items():
+        out[process_kind(name)] = round(out.get(process_kind(name), 0.0) + ms, 3)
+    return out
+
+
+def scale_records(quick: bool = False) -> list[dict]:
+    """One run per (scene, mode, robots per driver process): the stack's cost as N grows."""
+    records = []
+    short = _short_paper_s1() if quick else None
+    for scene, mode, k, extra in SCALE_QUICK if quick else SCALE:
+        path = short if scene == "paper-s1-short" else scene
+        s = run_stack(path, *(("--realtime",) if mode == "realtime" else ()), "--robots-per-process", str(k),
+                      *extra, timeline=False)
+        st = s["stack"]
+        ticks = max(round(s["t_end"] / s["dt"]), 1)
+        records.append({
+            "name": f"{scene}/{mode}/k{k}" + ("/" + s["backend"] if extra else ""), "scenario": s["scenario"],
+            "n_robots": s["n_robots"], "mode": mode, "robots_per_process": k, "backend": s["backend"],
+            "processes": len(st["services"]), "ticks": ticks, "reached": s["reached"], "t_reached": s["t_reached"],
+            "contacts": sum(s["contacts"].values()), "violations": sum(s["violations"].values()),
+            "rtf": st["realtime_factor"], "wall_s": st["wall_s"],
+            "state_to_cmd_ms_p50": st["state_to_cmd_ms"]["p50"], "state_to_cmd_ms_p99": st["state_to_cmd_ms"]["p99"],
+            "deadline_misses": st["deadline_misses"] if mode == "realtime" else None,
+            "deadline_miss_fraction": round(st["deadline_misses"] / ticks, 5) if mode == "realtime" else None,
+            "controller_tick_ms": s["controller"]["tick_ms"], "infeasible": s["controller"]["infeasible"],
+            "pruning": s["controller"].get("pruning"), "cpu_ms_per_tick": cpu_by_kind(s),
+            "sched": scheduling(s), "recording_complete": (s.get("recording") or {}).get("complete")})
+        print(_scale_row(records[-1]), flush=True)
+    return records
+
+
+def _scale_row(r: dict) -> str:
+    cpu = "  ".join(f"{k} {v:.2f}" for k, v in r["cpu_ms_per_tick"].items())
+    tick = r["controller_tick_ms"] or {}
+    return (f"{r['name']:<34} N={r['n_robots']:<3} procs={r['processes']:<3} rtf={r['rtf']}  reached={r['reached']}  "
+            f"contacts={r['contacts']} violations={r['violations']}  state->cmd p50={r['state_to_cmd_ms_p50']} "
+            f"p99={r['state_to_cmd_ms_p99']} ms  misses={r['deadline_misses']}  controller tick "
+            f"p50={tick.get('p50')} p99={tick.get('p99')} ms\n    cpu ms/tick: {cpu}")
+
+
 def _short_paper_s1() -> str:
     import tempfile
 
@@ -315,6 +375,8 @@ def main(args) -> int:
         records = stack_records(quick=args.quick)
     elif args.what == "secure":
         records = secure_records(quick=args.quick)
+    elif args.what == "scale":
+        records = scale_records(quick=args.quick)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(2)
     if args.json:

@@ -341,8 +341,9 @@ def build_parser() -> argparse.ArgumentParser:
     ki.set_defaults(func=cmd_keys)
 
     b = sub.add_parser("bench", help="benchmarks, printed and written as JSON")
-    b.add_argument("what", choices=("controller", "stack", "secure"),
-                   help="which benchmark (secure: the secure profile against the peer mesh)")
+    b.add_argument("what", choices=("controller", "stack", "secure", "scale"),
+                   help="which benchmark (secure: the secure profile against the peer mesh; scale: the "
+                        "stack at N = 4, 20, 50 with drivers hosting several robots)")
     b.add_argument("--json", metavar="FILE", help="also write the records as JSON")
     b.add_argument("--quick", action="store_true", help="fewer ticks (a smoke run, not for docs)")
     b.add_argument("--wait-idle", metavar="LOAD", type=load_limit,

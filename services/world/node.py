@@ -32,6 +32,8 @@ from common.node import load_or_exit, node_parser, setup_logging
 from common.stats import Histogram
 from common.topics import CONTROLLER, DRIVER, WORLD
 
+LATE_LOGGED = 50  # realtime: deadline misses logged one by one, then only counted
+
 PORTS = Ports(WORLD, inputs={
     # the loop's waker in lockstep only: realtime is paced by the wall clock, and a waker's timeouts
     # are less punctual (tick start jitter p99 0.63-1.82 vs 0.67-0.77 ms, docs/architecture.md)
@@ -92,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
             # odom subscription): one restarted mid-tick misses odom(k), and waiting for its
             # actuation(k) would stall a lockstep run for the whole deadline
             sent_to = node.alive()
+            started = time.monotonic()  # tick k starts for the chain: its odometry goes out now
             for port, m in core.critical_messages(world):  # the tick's critical path first
                 node.publish(port, m)
             for port, m in core.observer_messages(world, layout):
@@ -99,8 +102,11 @@ def main(argv: list[str] | None = None) -> int:
             last_sent = (k, t)
             node.stats(counters)  # the counters up to the last step, as before this tick's wait
             if args.realtime:
-                late = time.monotonic() - (t_wall0 + k * dt)
+                late = started - (t_wall0 + k * dt)
                 late_ticks, _ = late_ticks + int(late > 0.5 * dt), lateness.add(late * 1e3)
+                if late > 0.5 * dt and late_ticks <= LATE_LOGGED:  # a deadline miss: when, by how much
+                    log.warning("event=late_tick tick=%d late_ms=%.2f%s", k, late * 1e3,
+                                " (no more logged)" if late_ticks == LATE_LOGGED else "")
                 node.take_until(t_wall0 + (k + 1) * dt, take, done=inputs.over)
                 present = inputs.present(k, time.monotonic(), dt)
             else:

@@ -47,3 +47,21 @@ def test_bench_stack_writes_the_fields_the_issue_asks_for(tmp_path):
     assert records["paper-s1/realtime"]["tick_start_late_ms"]["n"] > 0
     assert "tick start lateness" in r.stdout
     assert "recorder cost:" in r.stdout
+
+
+def test_bench_scale_writes_one_line_per_run_with_the_issues_fields(tmp_path):
+    out = tmp_path / "scale.json"
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "bench", "scale", "--quick", "--json", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=380)
+    assert r.returncode == 0, r.stderr[-2000:]
+    records = json.loads(out.read_text())
+    assert [(x["mode"], x["robots_per_process"]) for x in records] == [("lockstep", 1), ("lockstep", 2),
+                                                                         ("realtime", 2)]
+    for rec in records:
+        assert {"n_robots", "mode", "robots_per_process", "rtf", "state_to_cmd_ms_p50", "state_to_cmd_ms_p99",
+                "deadline_misses", "cpu_ms_per_tick", "machine"} <= set(rec)
+        assert rec["n_robots"] == 4 and rec["contacts"] == 0 and rec["rtf"] > 0
+        cpu = rec["cpu_ms_per_tick"]  # per kind: every driver process counted under "driver"
+        assert {"world", "driver", "controller", "tracker", "supervisor"} <= set(cpu), cpu
+    assert records[0]["processes"] == records[1]["processes"] + 2  # four drivers in two hosts
+    assert records[2]["deadline_misses"] is not None and records[0]["deadline_misses"] is None
