@@ -90,3 +90,16 @@ def test_kill_9_of_a_host_brakes_its_robots_and_the_run_recovers(tmp_path):
         print(check_braking(obs, i, a, b, float(sc.alpha[i]), sc.dt))
     for i in (0, 1):  # their host lived: no stretch longer than the watchdog's timeout
         assert not any(b - a > 6 for a, b in braking_stretches(obs, i, first, first + 20)), i
+
+
+def test_grid_20_through_the_stack_in_hosts_of_ten(tmp_path):
+    """The big scene's first 2 s (the formation's first contact with the bounds comes later:
+    the whole run is `flexform bench scale`'s): two hosts of ten, the controller pruning."""
+    sc = scenario_variant(tmp_path, "grid-20", t_max=2.0)
+    rc, s, _ = run_up(str(sc), "--robots-per-process", "10", out=tmp_path / "run", ns="t-host-grid")
+    assert s["n_robots"] == 20 and s["t_end"] == pytest.approx(2.0), s
+    assert not any(s["contacts"].values()) and not any(s["violations"].values()), s
+    assert [k for k in s["stack"]["services"] if k.startswith("driver")] == ["drivers-0-9", "drivers-10-19"]
+    pruning = s["controller"]["pruning"]
+    assert pruning and pruning["rows"] > 250 and pruning["rows_solved_mean"] < pruning["rows"], pruning
+    assert s["recording"]["complete"], s["recording"]
