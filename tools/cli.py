@@ -182,6 +182,8 @@ def _joined_run(args: argparse.Namespace, scenario: str, timeout: float) -> dict
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from common.keys import init
     from common.topics import ROUTER
     from deploy.graph import stack_grants
@@ -190,7 +192,11 @@ def cmd_keys(args: argparse.Namespace) -> int:
     path = resolve_stack_path(args.stack)
     if path is None:
         raise ConfigError(str(STACK_DIR / f"{args.stack}.toml"), "--stack", "no such stack file")
-    who = sorted({g.identity for g in stack_grants(load_stack(path), "keys", args.robots)})
+    stack = load_stack(path)
+    if args.robots_per_process is not None:  # the hosts' identities (drivers-<a>-<b>), as up's option
+        stack = replace(stack, processes=tuple(replace(sp, robots_per_process=args.robots_per_process)
+                                               if sp.per_robot else sp for sp in stack.processes))
+    who = sorted({g.identity for g in stack_grants(stack, "keys", args.robots)})
     made = init(Path(args.folder), [ROUTER, *who], days=args.days)
     print(f"flexform keys: a CA and {len(made)} certificates (CN = identity, valid {args.days} days) in "
           f"{args.folder}: {', '.join(p.stem for p in made)}")
@@ -338,6 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
     ki.add_argument("--stack", default="default", help="whose identities (default: the default stack)")
     ki.add_argument("--robots", type=positive_int, default=8, help="drivers driver-0 .. driver-<N-1> (default 8)")
     ki.add_argument("--days", type=positive_int, default=365, help="validity (default 365)")
+    ki.add_argument("--robots-per-process", type=positive_int, metavar="K",
+                    help="certificates for driver hosts of K robots (drivers-<a>-<b>), as `up --robots-per-process K`")
     ki.set_defaults(func=cmd_keys)
 
     b = sub.add_parser("bench", help="benchmarks, printed and written as JSON")

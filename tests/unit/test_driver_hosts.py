@@ -47,3 +47,17 @@ def test_a_host_may_put_only_its_robots_keys_and_speak_only_as_them():
     # one per robot, as before: each driver-<i> its own name
     plain = grants(NS, [ports_of(sp.module) for sp in load_stack(STACK_DIR / "default.toml").processes], 2)
     assert may(plain, "driver-1", "speak", "driver-1") and not may(plain, "driver-1", "speak", "driver-0")
+
+
+def test_keys_init_makes_the_hosts_certificates(tmp_path):
+    import subprocess
+    import sys
+
+    from common.keys import check
+
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "keys", "init", str(tmp_path / "k"), "--robots", "5",
+                        "--robots-per-process", "2"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    made = sorted(p.stem for p in (tmp_path / "k").glob("driver*.crt"))
+    assert made == ["drivers-0-1", "drivers-2-3", "drivers-4-4"]
+    check(tmp_path / "k", made)  # raises if one is missing, foreign or unreadable
