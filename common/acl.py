@@ -28,9 +28,10 @@ from typing import Literal
 from common.dataflow import Ports
 from common.topics import RECORDER, ROBOT_TOPICS, SUPERVISOR, Topics
 
-# answer: declare a queryable there; speak: hold the liveliness token (and handshake subscriber)
-# of that name (a host of several robots speaks as each robot's driver-<i>; default: its own)
-Verb = Literal["put", "sub", "answer", "speak"]
+# answer: declare a queryable there (and hear its queries, reply); ask: query there (and hear
+# the replies); speak: hold the liveliness token (and handshake subscriber) of that name (a host
+# of several robots speaks as each robot's driver-<i>; default: its own)
+Verb = Literal["put", "sub", "answer", "ask", "speak"]
 ADMIN = "admin"  # flexform faults: the fault policy; a new target
 MONITOR = "monitor"
 
@@ -45,7 +46,10 @@ class Grant:
 # What identities outside a stack's ports do, by Topics method (None: every identity).
 SIDE: dict[str | None, dict[Verb, tuple[str, ...]]] = {
     None: {"sub": ("faults", "supervisor_events")},  # the fault layer; the supervisor's halt
-    SUPERVISOR: {"put": ("supervisor_events",), "sub": ("truth", "status", "events")},
+    # a joined host's supervisor answers with its share of the run folder, the run's asks for it
+    # (deploy/run_files.py; both log in as the supervisor)
+    SUPERVISOR: {"put": ("supervisor_events",), "sub": ("truth", "status", "events"),
+                 "answer": ("supervisor_files",), "ask": ("supervisor_files",)},
     ADMIN: {"put": ("faults", "target")},
     MONITOR: {"sub": ("status", "truth", "sheet", "tracks", "target", "state", "events", "supervisor_events")},
     # how much it has recorded (flexform replay --wait-for asks; replay has no identity on a
@@ -114,7 +118,8 @@ def access_control(ns: str, grants_: Iterable[Grant], by: Literal["usernames", "
     T = Topics(ns)
     by_identity: dict[str, dict[Verb, list[str]]] = {}
     for g in grants_:
-        by_identity.setdefault(g.identity, {"put": [], "sub": [], "answer": [], "speak": []})[g.verb].append(g.key)
+        by_identity.setdefault(g.identity, {"put": [], "sub": [], "answer": [], "ask": [], "speak": []}
+                               )[g.verb].append(g.key)
     # every identity: hear subscriber declarations (see the module docstring), watch presence
     rules = [_rule("hear-subscribers", "egress", ["declare_subscriber"], [T.all(), T.hello()]),
              _rule("watch-presence", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [T.alive()]),
@@ -133,8 +138,13 @@ def access_control(ns: str, grants_: Iterable[Grant], by: Literal["usernames", "
                       _rule(f"{who}:receive", "egress", ["put", "delete"], sorted(verbs["sub"]))]
             own += [f"{who}:subscribe", f"{who}:receive"]
         if verbs["answer"]:
-            rules.append(_rule(f"{who}:answer", "ingress", ["declare_queryable"], sorted(verbs["answer"])))
-            own.append(f"{who}:answer")
+            rules += [_rule(f"{who}:answer", "ingress", ["declare_queryable", "reply"], sorted(verbs["answer"])),
+                      _rule(f"{who}:queried", "egress", ["query"], sorted(verbs["answer"]))]
+            own += [f"{who}:answer", f"{who}:queried"]
+        if verbs["ask"]:
+            rules += [_rule(f"{who}:ask", "ingress", ["query"], sorted(verbs["ask"])),
+                      _rule(f"{who}:answered", "egress", ["reply"], sorted(verbs["ask"]))]
+            own += [f"{who}:ask", f"{who}:answered"]
         subjects.append({"id": who, by: [who]})
         policies.append({"id": who, "subjects": [who],
                          "rules": ["hear-subscribers", "watch-presence", "see-presence", *own]})

@@ -177,6 +177,11 @@ class Topics:
     def faults(self) -> str:
         return self._k("admin/faults")
 
+    def supervisor_files(self, host: str | None = None) -> str:
+        """A joined host's supervisor's queryable: its share of the run folder (deploy/run_files.py),
+        or ``*`` for every joined host."""
+        return self._k(f"supervisor/files/{'*' if host is None else validate_service(host)}")
+
     def recorder_received(self) -> str:
         """The recorder's queryable: how many messages it has taken (a replay's end-of-stream check)."""
         return self._k("recorder/received")

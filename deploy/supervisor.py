@@ -54,6 +54,7 @@ STOP_GRACE_S = 5.0
 # its CPU 3.4 -> 2.5 s of a 21 s run. The books are decided from message content, so
 # batching changes no result; a run's end is noticed at most one period late.
 SUPERVISE_PERIOD_S = 0.02
+FILES_WAIT_S = 10.0  # a joined host's files: how long the run's supervisor waits for them, and it to be asked
 HALT_WAIT_S = 3.0  # how long a halted run waits for the world's end event
 
 BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -313,6 +314,8 @@ class Supervisor:
                 code = EXIT_SERVICE_FAILED if self.failed else None
                 self.stop_all()
                 self._wait_elsewhere(alive)
+                if self.secure and self.elsewhere:
+                    self._fetch_joined_files(bus)
                 write_ledger(self.run_dir, SUPERVISOR, bus.published())
                 return self._finish(book, wall0, code)
         finally:
@@ -354,6 +357,38 @@ class Supervisor:
         if self.elsewhere and not alive.wait_for(self.elsewhere, timeout, present=False):
             self.say(f"event=elsewhere_still_up services={sorted(set(self.elsewhere) & alive.alive)}")
 
+    def _fetch_joined_files(self, bus) -> None:
+        """The joined hosts' stats and ledgers (deploy/run_files.py) into this run folder: on
+        real machines they were written to the robot host's copy of it."""
+        from deploy.run_files import accept
+
+        hosts = []
+        for reply in bus.session.get(bus.topics.supervisor_files(), timeout=FILES_WAIT_S):
+            if reply.ok is None:
+                continue
+            host, written, refused = accept(self.run_dir, reply.ok.payload.to_bytes())
+            hosts.append(host)
+            self.say(f"event=joined_files host={host} written={len(written)} refused={refused}")
+        if not hosts:
+            self.say("event=joined_files none: the services started elsewhere sent no files (not --join, "
+                     "or gone); their stats are in summary.json only if this folder has them")
+
+    def _serve_files(self, bus, answerer, alive) -> None:
+        """After this host's services stopped: answer the run's supervisor with their stats and
+        ledgers (it asks once the services are gone), for up to FILES_WAIT_S."""
+        from deploy.run_files import collect, encode
+
+        names = [t for c in self.children for t in dict.fromkeys([c.name, *c.tokens])]
+        pids = [pid for c in self.children for pid in c.pids]
+        payload = encode(self.files_host, collect(self.run_dir, names, pids))
+        deadline = time.monotonic() + FILES_WAIT_S
+        while time.monotonic() < deadline:
+            if answerer.answer(payload):
+                self.say(f"event=files_sent host={self.files_host} bytes={len(payload)}")
+                return
+            time.sleep(0.02)
+        self.say(f"event=files_not_asked host={self.files_host} waited_s={FILES_WAIT_S}")
+
     def _run_joined(self) -> int:
         """up --join DIR: this host's services (--only) of the run in DIR, as clients of its router.
 
@@ -371,6 +406,10 @@ class Supervisor:
                      credentials=self.logins.get(ENV_CREDENTIALS), keys=self.logins.get(ENV_KEYS)) as bus:
                 bus.subscribe(bus.topics.events(), Event)
                 self.events = bus.publisher(bus.topics.supervisor_events(), Event)
+                from deploy.run_files import host_label
+
+                self.files_host = host_label(socket.gethostname(), os.getpid())
+                files = bus.answerer(bus.topics.supervisor_files(self.files_host))
                 alive = bus.watch_alive("*")
                 self.say(f"event=join pid={os.getpid()} run={self.join} connect={self.endpoint} ns={self.ns} "
                          f"services={[c.name for c in self.children]}")
@@ -390,6 +429,8 @@ class Supervisor:
                         break
                 self.say(f"event=end over={book.over} failed={self.failed} interrupted={self.interrupted}")
                 self.stop_all()
+                if not self.interrupted:
+                    self._serve_files(bus, files, alive)
                 return EXIT_SERVICE_FAILED if self.failed else EXIT_OK
         finally:
             self.stop_all()

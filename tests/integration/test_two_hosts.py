@@ -7,6 +7,7 @@ outage. Needs root, iproute2 and nftables (`make test` installs nftables as root
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -31,13 +32,23 @@ def cli(*args: str) -> list[str]:
 class Split:
     """The base host's `flexform up` and the robot host's `flexform up --join`, each in its namespace."""
 
-    def __init__(self, hosts: TwoHosts, stack: str, run_dir, ns: str, *extra: str):
+    def __init__(self, hosts: TwoHosts, stack: str, run_dir, ns: str, *extra: str, robot_dir=None):
+        """robot_dir: the robot host joins its own copy of the run folder (stack.json and the
+        credentials copied there, as on real machines) instead of the base's."""
         self.run_dir = run_dir
         self.base = subprocess.Popen(hosts.base_cmd(cli("up", stack, "--secure", "--host", BASE_ADDR, *extra,
                                                         "--only", BASE_SERVICES, "--out", str(run_dir),
                                                         "--ns", ns, "--quiet")),
                                      cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        self.robot = subprocess.Popen(hosts.robot_cmd(cli("up", stack, "--join", str(run_dir),
+        if robot_dir is not None:
+            deadline = time.monotonic() + 60
+            while not ((run_dir / "stack.json").exists() and (run_dir / "credentials").exists()):
+                assert self.base.poll() is None and time.monotonic() < deadline, self.base.stdout.read()
+                time.sleep(0.05)
+            robot_dir.mkdir()
+            for name in ("stack.json", "credentials"):
+                shutil.copy2(run_dir / name, robot_dir / name)  # the credentials keep their mode 0600
+        self.robot = subprocess.Popen(hosts.robot_cmd(cli("up", stack, "--join", str(robot_dir or run_dir),
                                                           "--only", ROBOT_SERVICES)),
                                       cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -99,10 +110,16 @@ def test_a_lockstep_run_over_two_hosts_is_the_single_host_run(tmp_path):
     finally:
         one.close()
     with TwoHosts() as hosts:
-        split = Split(hosts, stack, tmp_path / "two", "t-2h-two")
+        # the robot host in its own copy of the run folder, as on real machines: what the base's
+        # summary has of the world and the drivers came over the bus (deploy/run_files.py)
+        split = Split(hosts, stack, tmp_path / "two", "t-2h-two", robot_dir=tmp_path / "robot-host")
         base, robot, two = split.wait()
     assert (rc_one, base, robot) == (1, 1, 0), split.output()  # t_max, not reached: 1; the joined host: 0
+    assert not (tmp_path / "two" / "logs" / "world.log").exists()  # the world's log stayed on its host
+    assert (tmp_path / "robot-host" / "stats" / "driver-0.json").exists()
+    assert "event=joined_files" in (tmp_path / "two" / "logs" / "supervisor.log").read_text()
     assert two["stack"]["digests"] == single["stack"]["digests"]
+    assert two["recording"]["complete"], two["recording"]  # the robot host's ledgers came too
     assert two["t_end"] == pytest.approx(4.0) and not any(two["contacts"].values())
     hops = two["stack"]["hops_ms"]
     assert {"world->driver", "driver->world", "driver->controller", "controller->driver"} <= set(hops)
