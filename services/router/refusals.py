@@ -46,6 +46,11 @@ class Refusals:
 
     def take(self, line: str, now: float) -> list[str]:
         """The log lines that this Zenoh log line gives now (often none)."""
+        if not self.caching and " is authorized to " in line:
+            # the common line, one or two per message routed (42 a lockstep tick of paper-s1): an
+            # authorised decision outside a cache's working-out changes nothing here (a login is
+            # learnt from the decisions that refuse it); the regexes below cost ~2.3 us a line
+            return []
         line = ANSI.sub("", line).rstrip("\n")
         t = THREAD.search(line)
         thread = t.group(1) if t else ""

@@ -70,3 +70,15 @@ def test_working_out_the_cache_is_not_a_refusal_but_a_cached_denial_is():
     assert [x for ln in lines for x in r.take(ln, 0.0)] == [] and r.total == 0
     denied = f"{head}Using cached result: {ZID} is unauthorized to Put (ingress) on {key}"
     assert r.take(denied, 0.1) == [f"event=refused why=denied who=supervisor action=Put flow=ingress key={key} n=1"]
+
+
+
+def test_authorised_lines_take_the_fast_way_and_a_cache_being_worked_out_does_not():
+    r = Refusals()
+    assert all(r.take(OK, float(i)) == [] for i in range(100)) and r.total == 0
+    r.take("rx-0 ThreadId(08) zenoh::net::routing::interceptor::access_control: ACL (ingress): caching "
+           "permissions for `flexform/ns/robot/2/state`", 0.0)
+    assert r.caching  # then every line is read: the cache's own decisions are not refusals
+    assert r.take(DENIED, 1.0) == [] and r.total == 0
+    assert r.take(OK, 2.0) == [] and not r.caching  # a decision on another key ends the working-out
+    assert r.take(DENIED, 3.0) and r.total == 1
