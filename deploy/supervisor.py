@@ -579,8 +579,10 @@ class Supervisor:
     # ------------------------------------------------------------------ summary
 
     def record(self) -> RunRecord:
-        backend = next((_last_value(c.argv, "--backend") for c in self.children if c.spec.name == CONTROLLER),
-                       None) or DEFAULT_BACKEND
+        # what the controller said it ran (also one started elsewhere: --only); else its command line
+        backend = read_stats(self.run_dir).get(CONTROLLER, {}).get("backend") or next(
+            (_last_value(c.argv, "--backend") for c in self.children if c.spec.name == CONTROLLER), None) \
+            or DEFAULT_BACKEND
         return RunRecord(self.run_dir, self.realtime, self.seed, backend, self.interrupted, self.failed,
                          [(c.name, c.restarts, c.pids) for c in self.children], self.cpu_latency.state)
 

@@ -18,6 +18,7 @@ from pathlib import Path
 from common.toml_fields import ConfigError
 from common.topics import CONTROLLER
 from common.verdict import EXIT_BAD_INPUT, run_exit_code
+from services.controller.backends import BACKENDS, DEFAULT_BACKEND
 
 
 class _Parser(argparse.ArgumentParser):
@@ -262,9 +263,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return bench.main(args)
 
 
-# the controller's QP backends, default first (services.controller.backends.BACKENDS / DEFAULT_BACKEND,
-# spelled here too so `flexform --help` need not import CVXPY; a unit test keeps them equal)
-BACKEND_NAMES = ("cvxpy-param", "cvxpy", "daqp")
+# the controller's QP backends, default first (backends imports its solvers only when one is made:
+# `flexform --help` loads no CVXPY)
+BACKEND_NAMES = (DEFAULT_BACKEND, *(b for b in BACKENDS if b != DEFAULT_BACKEND))
 UNSAFE_START_HELP = ("run even if the start breaks a CBF bound (robots closer than cbf.d_min_agent or "
                      "farther than cbf.d_max, a robot inside an obstacle's bound): recovery experiments")
 

@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             pc = tick_ms.percentiles() if len(tick_ms) else {"p50": 0.0, "p99": 0.0}
             top = float(tick_ms.values().max()) if len(tick_ms) else 0.0
             return {**ctrl.stats, "tick_ms": {"p50": pc["p50"], "p99": pc["p99"], "max": top},
-                    "pruning": ctrl.pruning()}
+                    "pruning": ctrl.pruning(), "backend": args.backend}
 
         node.announce(args.consumers, args.ready_timeout)
         # who takes part, before tick 0 (briefly: after a restart a dead one must not hold us back;
