@@ -377,7 +377,7 @@ class Bus:
         self.mode = mode or os.environ.get(ENV_MODE) or None
         if self.mode is not None and self.mode not in MODES:
             raise ValueError(f"{ENV_MODE}/mode must be one of {', '.join(MODES)}, got {self.mode!r}")
-        self.faults = NodeFaults(self.service, self.mode) if fault_layer else None
+        self.faults = NodeFaults(self.service, self.mode, self.speaks_as) if fault_layer else None
         self._ticks = TickGuard()
         self.last_tick = self._ticks.last_tick  # newest valid tick per key, delivered or not
         self._arrival = False  # a message arrived (delivered or withheld) since the last check

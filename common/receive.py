@@ -58,13 +58,17 @@ class TickGuard:
 
 
 class NodeFaults(FaultLayer):
-    def __init__(self, service: str, mode: str | None):
+    def __init__(self, service: str, mode: str | None, names: tuple[str, ...] | None = None):
+        """names: what the process is on the bus (a driver host: each robot's driver-<i>); its
+        policy file is written under each, so `flexform faults` finds a confirmation for every
+        token it sees."""
         path = os.environ.get(ENV_FAULTS)
         seed = os.environ.get(ENV_SEED, "0")
         if not seed.lstrip("-").isdigit():
             raise ValueError(f"{ENV_SEED} must be an integer, got {seed!r}")
         super().__init__(load_faults(path) if path else (), int(seed))
         self.service, self.mode = service, mode
+        self.names = names or (service,)
 
     @property
     def snapshot_counts(self) -> dict[str, dict[str, int]]:
@@ -90,13 +94,14 @@ class NodeFaults(FaultLayer):
         run = os.environ.get(ENV_RUN_DIR)
         if not run:
             return
-        path = Path(run) / "faults" / f"{self.service}.json"
         data = {"service": self.service, "mode": self.mode, "seed": self.seed,
                 "policies": self.snapshot(), "updated_ns": time.time_ns()}
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(msgspec.json.encode(data).decode())
-            tmp.replace(path)
+            for name in self.names:
+                path = Path(run) / "faults" / f"{name}.json"
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(".tmp")
+                tmp.write_text(msgspec.json.encode(data).decode())
+                tmp.replace(path)
         except OSError as e:  # reporting only: never stop a node over it
             log.warning("service=%s event=faults_file_failed error=%s", self.service, e)

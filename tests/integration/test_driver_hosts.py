@@ -103,3 +103,30 @@ def test_grid_20_through_the_stack_in_hosts_of_ten(tmp_path):
     pruning = s["controller"]["pruning"]
     assert pruning and pruning["rows"] > 250 and pruning["rows_solved_mean"] < pruning["rows"], pruning
     assert s["recording"]["complete"], s["recording"]
+
+
+def test_a_live_fault_policy_is_confirmed_by_every_robot_of_a_host(tmp_path):
+    """`flexform faults set` mid-run on a stack of two driver hosts: the hosts write their policy
+    under each robot's name (the tokens the tool sees), so the tool confirms all of them, and
+    the commands' drops are counted."""
+    import subprocess
+    import sys
+
+    from tests.integration.stack_util import ROOT
+
+    scene = scenario_variant(tmp_path, "paper-s1", t_max=30.0)  # the tool takes ~1 s: most of the run after it
+    run = tmp_path / "run"
+    up = Up(str(scene), "--robots-per-process", "2", out=run, ns="t-host-faults")
+    try:
+        up.wait_log(r"event=ready service=controller", 60)
+        cli = subprocess.run([sys.executable, "-m", "tools.cli", "faults", "set", "robot/*/cmd", "drop=0.2",
+                              "--run", str(run)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        rc, s = up.wait(300)
+    finally:
+        up.close()
+    assert cli.returncode == 0, cli.stderr
+    # the world, the tracker, the controller, the recorder and four robots of two hosts
+    assert "applied by 8 services" in cli.stdout, cli.stdout
+    assert sorted(p.stem for p in (run / "faults").glob("driver*.json")) == [f"driver-{i}" for i in range(4)]
+    assert all(s["faults"]["per_key"][f"robot/{i}/cmd"]["dropped"] > 0 for i in range(4)), s["faults"]
+    assert not any(s["contacts"].values()), s
