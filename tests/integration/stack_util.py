@@ -59,6 +59,20 @@ class Up:
             time.sleep(0.05)
         raise AssertionError(f"no {pattern!r} in {name}.log within {timeout} s:\n{self.log(name)}")
 
+    def wait_sim_time(self, t: float, timeout: float = 120) -> float:
+        """Until the world's stats file (rewritten each second) says sim time >= t; the time it
+        said (AssertionError if the run made no such progress within timeout s)."""
+        stats, seen = self.out / "stats" / "world.json", None
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                if (seen := json.loads(stats.read_text())["t"]) >= t:
+                    return seen
+            except (OSError, ValueError, KeyError):
+                pass  # not written yet, or being replaced
+            time.sleep(0.05)
+        raise AssertionError(f"the run reached no t >= {t} s within {timeout} s (last seen {seen})")
+
     def port(self) -> int:
         return int(self.wait_log(r"port=(\d+)", 30).group(1))
 

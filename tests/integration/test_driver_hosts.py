@@ -7,7 +7,6 @@ import json
 import os
 import re
 import signal
-import time
 
 import pytest
 
@@ -59,15 +58,7 @@ def test_kill_9_of_a_host_brakes_its_robots_and_the_run_recovers(tmp_path):
     try:
         obs = Observer(up, n=4)
         up.wait_log(r"event=ready service=controller", 60)
-        stats = tmp_path / "run" / "stats" / "world.json"
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            try:
-                if json.loads(stats.read_text())["t"] >= 5.0:
-                    break
-            except (OSError, ValueError, KeyError):
-                pass
-            time.sleep(0.05)
+        up.wait_sim_time(5.0)
         os.kill(up.pid("drivers-2-3"), signal.SIGKILL)
         up.wait_log(r"event=restart service=drivers-2-3 pid=(\d+)", 30)
         rc, s = up.wait(300)

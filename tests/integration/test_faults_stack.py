@@ -128,14 +128,7 @@ def test_realtime_jitter_and_drop_then_a_live_policy_change(tmp_path):
     up = Up("paper-s1", "--realtime", "--faults", str(faults), out=run, ns="t-rtfaults")
     try:
         up.wait_log(r"event=ready service=controller", 60)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # mid-run: sim time 10 s
-            try:
-                if json.loads((run / "stats" / "world.json").read_text())["t"] >= 10.0:
-                    break
-            except (OSError, ValueError, KeyError):
-                pass
-            time.sleep(0.1)
+        up.wait_sim_time(10.0, timeout=60)  # mid-run
         cli = subprocess.run([sys.executable, "-m", "tools.cli", "faults", "set", "obstacles/tracks", "drop=0.3",
                               "--run", str(run)], cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert cli.returncode == 0, cli.stderr

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import signal
@@ -108,15 +107,7 @@ def test_kill_9_mid_run(tmp_path, victim):
     try:
         obs = Observer(up, n=4)
         up.wait_log(r"event=ready service=controller", 60)
-        stats = tmp_path / "run" / "stats" / "world.json"
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:  # the world's stats file carries sim time
-            try:
-                if json.loads(stats.read_text())["t"] >= 5.0:
-                    break
-            except (OSError, ValueError, KeyError):
-                pass
-            time.sleep(0.05)
+        up.wait_sim_time(5.0)
         k_kill = max(obs.P)
         os.kill(up.pid(victim), signal.SIGKILL)
         up.wait_log(rf"event=restart service={victim} pid=(\d+)", 30)

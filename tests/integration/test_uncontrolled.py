@@ -4,11 +4,9 @@ command again, and summary.json shows that one interval (issue 18)."""
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import signal
-import time
 
 import pytest
 
@@ -22,17 +20,7 @@ def test_kill_9_of_a_driver_gives_one_uncontrolled_interval(tmp_path):
     up = Up(str(sc), out=tmp_path / "run", ns="t-uncontrolled")
     try:
         up.wait_log(r"event=ready service=controller", 60)
-        stats = tmp_path / "run" / "stats" / "world.json"
-        deadline = time.monotonic() + 60
-        t_kill = None
-        while time.monotonic() < deadline:  # progress: the world's stats carry sim time
-            try:
-                if (t_kill := json.loads(stats.read_text())["t"]) >= 2.0:
-                    break
-            except (OSError, ValueError, KeyError):
-                pass
-            time.sleep(0.05)
-        assert t_kill is not None and t_kill >= 2.0, "the run made no progress"
+        t_kill = up.wait_sim_time(2.0, timeout=60)
         os.kill(up.pid("driver-1"), signal.SIGKILL)
         up.wait_log(r"event=restart service=driver-1 pid=(\d+)", 30)
         up.wait_log(r"event=controlled tick=\d+ robot=1", 30, name="controller")
