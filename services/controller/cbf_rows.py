@@ -252,9 +252,16 @@ class RowBuilder:
         XX[:2] -= t * Srow
         return moving & (t > 0.0) & (t < 1.0)
 
+    def times(self, c_x: np.ndarray, c_y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """A u without A: (c_x * M) u_x + (c_y * M) u_y, u = [U_x; U_y]."""
+        return c_x * (self.M @ u[: self.n]) + c_y * (self.M @ u[self.n:])
+
     def build(self, P: np.ndarray, Pdot: np.ndarray, obstacles: Obstacles,
-              pinned: np.ndarray | None = None, uncertainty: np.ndarray | None = None):
+              pinned: np.ndarray | None = None, uncertainty: np.ndarray | None = None, *, dense: bool = True):
         """(A (R x 2N), b (R,), h (R,), d (R,), (c_x, c_y)) for the current state.
+
+        dense=False: A is None (a pruned QP builds the rows it keeps from c_x, c_y and M: at
+        N = 50 the whole R x 2N A is 0.14 ms of a 0.31 ms build, for ~150 rows of 2950 used).
 
         pinned (N bools): robots whose input is known, not chosen (an uncontrolled robot
         braking on its own; the QP fixes it through its bounds): each row's braking authority a
@@ -265,19 +272,21 @@ class RowBuilder:
         if pinned is not None and not np.any(pinned):
             pinned = None
         if pinned is None and uncertainty is None:
-            return self._build(P, Pdot, obstacles, None)
+            return self._build(P, Pdot, obstacles, None, dense)
         free = np.ones(self.n) if pinned is None else (~np.asarray(pinned, bool)).astype(float)
         a_paper = np.abs(self.M) @ (self.alpha * free)
         v = self.slices["virtual_obstacle"]
         a_paper[v] = braking_authority(self.M[v] * free[None], self.alpha)
         widen = None if uncertainty is None else np.abs(self.M) @ np.asarray(uncertainty, float)
-        A, b, h, d, (c_x, c_y) = self._build(P, Pdot, obstacles, (a_paper, widen))
+        A, b, h, d, (c_x, c_y) = self._build(P, Pdot, obstacles, (a_paper, widen), dense)
         dead = a_paper <= 0.0  # every robot of the row is pinned
         if dead.any():
-            A[dead], b[dead], h[dead], c_x[dead], c_y[dead] = 0.0, BIG, np.inf, 0.0, 0.0
+            b[dead], h[dead], c_x[dead], c_y[dead] = BIG, np.inf, 0.0, 0.0
+            if A is not None:
+                A[dead] = 0.0
         return A, b, h, d, (c_x, c_y)
 
-    def _build(self, P, Pdot, obstacles: Obstacles, override):
+    def _build(self, P, Pdot, obstacles: Obstacles, override, dense: bool = True):
         """build() with override = None (the scenario's rows) or (a_paper (R,), widen (R,) | None)."""
         XXdot, D, unused, side = self.relative(P, Pdot, obstacles)
         if override is not None and override[1] is not None:
@@ -305,6 +314,8 @@ class RowBuilder:
         np.maximum(b, -BIG, out=b)
         if unused is not None:
             c[:, unused], b[unused], h[unused], d[unused] = 0.0, BIG, np.inf, np.nan
+        if not dense:
+            return None, b, h, d, (c[0], c[1])
         np.multiply(c.T[:, :, None], self._M3, out=self._A3)  # A = [c_x * M, c_y * M]
         return self._A, b, h, d, (c[0], c[1])
 

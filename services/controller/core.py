@@ -176,10 +176,11 @@ class Controller:
         elif not self.cbf.enabled:
             u = np.minimum(np.maximum(u_f, self._neg_box), self.box)  # the box alone: the clipped U_f
         else:
+            dense = not isinstance(self.qp, PrunedQP)  # pruned: only the kept rows of A are made
             if pinned is None and uncertainty is None:
-                A, b, h, _, (c_x, c_y) = self.rows.build(P, Pdot, obstacles)
+                A, b, h, _, (c_x, c_y) = self.rows.build(P, Pdot, obstacles, dense=dense)
             else:
-                A, b, h, _, (c_x, c_y) = self.rows.build(P, Pdot, obstacles, pinned, uncertainty)
+                A, b, h, _, (c_x, c_y) = self.rows.build(P, Pdot, obstacles, pinned, uncertainty, dense=dense)
             mins = np.minimum.reduceat(h, self._kind_starts).tolist()
             min_h.update(zip(self._kinds_present, mins, strict=True))
             self._pin_bounds(pinned, U_pin if pinned is not None else None)
@@ -197,7 +198,8 @@ class Controller:
                 else:
                     u, fallback = None, "brake"
             if u is not None and np.isfinite(u).all():
-                act = (A @ u >= b - 1e-6 * (1.0 + np.abs(b))).nonzero()[0]  # np.flatnonzero: +0.7 us
+                Au = A @ u if A is not None else self.rows.times(c_x, c_y, u)
+                act = (Au >= b - 1e-6 * (1.0 + np.abs(b))).nonzero()[0]  # np.flatnonzero: +0.7 us
                 active = [self.rows.labels[i] for i in act.tolist()]
             else:
                 u = None  # non-finite: brake (so from here u is finite or None, checked once)

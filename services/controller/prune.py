@@ -92,10 +92,18 @@ class PrunedQP:
             res.slack = slack
         return res
 
+    def _rows_of_A(self, A, rows: np.ndarray, c_x: np.ndarray, c_y: np.ndarray) -> np.ndarray:
+        """A's kept rows: from A, or (A None: the controller built no dense A) [c_x M, c_y M]."""
+        if A is not None:
+            return A[rows]
+        Mr = self.M[rows]
+        return np.hstack([c_x[rows, None] * Mr, c_y[rows, None] * Mr])
+
     def solve(self, u_f, A, b, c_x, c_y) -> QPResult:
         rows, qp = self._select(b, c_x, c_y)
-        return self._expand(qp.solve(u_f, A[rows], b[rows], c_x[rows], c_y[rows]), rows)
+        return self._expand(qp.solve(u_f, self._rows_of_A(A, rows, c_x, c_y), b[rows], c_x[rows], c_y[rows]), rows)
 
     def solve_slack(self, u_f, A, b, c_x, c_y) -> QPResult:
         rows, qp = self._select(b, c_x, c_y)
-        return self._expand(qp.solve_slack(u_f, A[rows], b[rows], c_x[rows], c_y[rows]), rows)
+        return self._expand(qp.solve_slack(u_f, self._rows_of_A(A, rows, c_x, c_y), b[rows], c_x[rows], c_y[rows]),
+                            rows)

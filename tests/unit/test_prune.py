@@ -86,6 +86,13 @@ def test_dropped_rows_are_inactive_in_the_full_qp():
         dropped = b >= reach
         assert dropped.any()
         assert np.all((A @ res.u)[dropped] <= b[dropped] + 1e-9)
+        # a pruned controller builds no dense A: its A u and kept rows from c_x, c_y and M
+        np.testing.assert_allclose(full.rows.times(c_x, c_y, res.u), A @ res.u, rtol=1e-12, atol=1e-12)
+        _, b2, _, _, (cx2, cy2) = full.rows.build(P, Pdot, obs, dense=False)
+        np.testing.assert_array_equal(b2, b)
+        rows = np.flatnonzero(~dropped)
+        np.testing.assert_array_equal(PrunedQP(lambda M: None, full.rows.M, sc.alpha, cover=1)._rows_of_A(
+            None, rows, cx2, cy2), A[rows])
 
 
 def test_a_run_builds_a_few_row_sets_not_one_a_tick():
