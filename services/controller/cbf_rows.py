@@ -412,6 +412,16 @@ class RowBuilder:
             root_d = np.sqrt(two_a * np.maximum(gap + cbf.margin, 0.0))
             b_d = eps * svr + self._braking_term(svr, root_d, a) + eps * root_d
             b_in = np.where(band, np.minimum(b_in, b_d), b_in)
+        past = ~outside & (depth >= cbf.margin) & self._band_rows & (svr < 0.0)
+        if past.any():
+            # a pair past its bound and still closing stops closing as hard as its authority
+            # allows (within a period if it can): the restoring row alone asks (eps + restore_rate)
+            # |v_r|, ~1 m/s^2 at 0.3 m/s (two hosts, 5 % loss: one robot stopped by its onboard
+            # watchdog, its neighbour following at the band's edge braked at 1.7 of its 3 m/s^2
+            # and ended 21 mm past D_min). At v_r = 0 the demand is 0: continuous.
+            cap = self._gain_cap if self._gain_cap is not None else eps
+            b_stop = np.maximum(-a, cap * svr)
+            b_in = np.where(past, np.minimum(b_in, b_stop), b_in)
         b = np.where(outside, b_out, b_in) + sgn * v_t2 / d
         return self._neg_sgn * nxy, b, h  # (c_x; c_y) = -sgn n
 

@@ -80,7 +80,7 @@ def test_obstacles_from_tracks_matches_the_eigvalsh_version(m):
         assert np.allclose(new.inflate, old.inflate, rtol=1e-12, atol=0.0)
 
 
-def reference_rows(rb: RowBuilder, P, Pdot, ob: Obstacles):
+def reference_rows(rb: RowBuilder, P, Pdot, ob: Obstacles, dt: float):
     """Every row's (c_x, c_y, b, h) from its label and the formulas of cbf_rows, one row at a time."""
     cbf, alpha = rb.cbf, rb.alpha
     D_obs = np.maximum(cbf.d_min_obstacle, ob.r + rb.d_r / 2) + (0.0 if ob.inflate is None else ob.inflate)
@@ -154,6 +154,9 @@ def reference_rows(rb: RowBuilder, P, Pdot, ob: Obstacles):
                 if -gap < cbf.margin and kind == "agent_agent":  # band: also braking against D
                     root = np.sqrt(2 * a * (gap + cbf.margin))
                     b = min(b, eps * sgn * v_r + sgn * v_t2 / d + a * sgn * v_r / root + eps * root)
+                elif kind == "agent_agent" and sgn * v_r < 0:  # past D, closing: stop closing
+                    gain = max(1.0 / dt - eps, 0.0)  # within a period, at most at a
+                    b = min(b, max(-a, gain * sgn * v_r) + sgn * v_t2 / d)
             c = -sgn * n
         rows.append((c[0], c[1], min(max(b, -BIG), BIG), h))
     return np.array(rows).T
@@ -176,7 +179,7 @@ def test_build_matches_each_row_on_its_own_as_obstacles_come_and_go(scenario, ac
         if m > rb.m:  # the QP sees the nearest ones only
             from services.controller.cbf_rows import nearest
             ob = nearest(ob, P, rb.m)
-        ref_cx, ref_cy, ref_b, ref_h = reference_rows(rb, P, Pdot, ob)
+        ref_cx, ref_cy, ref_b, ref_h = reference_rows(rb, P, Pdot, ob, sc.dt)
         for got, ref in ((c_x, ref_cx), (c_y, ref_cy), (b, ref_b), (h, ref_h)):
             assert np.allclose(got, ref, rtol=1e-10, atol=1e-10), (m, np.max(np.abs(got - ref)))
         assert np.array_equal(A, np.hstack((c_x[:, None] * rb.M, c_y[:, None] * rb.M)))

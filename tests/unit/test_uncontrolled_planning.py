@@ -90,3 +90,24 @@ def test_entering_the_margin_band_closing_stops_short_of_d_min():
     U_f = np.array([[5.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
     d = rollout(P, V, U_f, plan_around=True, T=2.0)
     assert d.min() >= D_MIN - 5e-4, d.min()
+
+
+def test_a_pair_past_d_min_and_closing_stops_closing_at_its_authority():
+    """Two hosts, 5 % loss: robot 1's uplink stalled 217 ms, the world's watchdog stopped it,
+    and robot 2 (following it at the band's edge) was planned past D_min once the controller
+    knew (its bound widened by robot 1's uncertainty). The restoring row alone asked
+    (eps + restore_rate) |v_r| ~ 1.2 m/s^2 of its 3 and the pair closed 21 mm past D_min.
+    Past the bound, a closing pair now stops closing at its braking authority."""
+    sc = make_scenario(cbf={"d_min_agent": D_MIN, "d_max": D_MAX})
+    depth, v = 0.01, 0.3
+    P = np.array([[0.0, D_MIN - depth, 4.0], [0.0, 0.0, 1.0]])  # robot 0 behind robot 1, 1 cm past D_min
+    V = np.array([[v, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    U_f = np.array([[5.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # the nominal pushes on
+    ctrl = Controller(sc, backend="daqp")
+    U, _ = ctrl.filter(P, V, U_f, None, UNCONTROLLED)
+    authority = sc.cbf.brake_fraction * float(sc.alpha[0])  # robot 1 is pinned: robot 0's share only
+    assert -U[0, 0] >= 0.99 * authority, (U[:, 0], authority)
+    d = rollout(P, V, U_f, plan_around=True, T=1.0)
+    # it stops within its braking distance at that authority (plus a period's travel), then reopens
+    assert d.min() >= D_MIN - depth - v * v / (2 * authority) - v * DT, d.min()
+    assert d[-1] > d.min()
