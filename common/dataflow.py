@@ -116,7 +116,6 @@ class Node:
         T = bus.topics
         self.hops, self.stats_file = Hops(), StatsFile(self.name)
         self.sub: dict[str, object] = {}
-        self._subs_of: dict[str, list] = {}  # port -> its subscriptions (a host's own port: one per robot)
         self._needs: dict[str, list[tuple[str, str]]] = {}  # TICK port -> [(key, owner)]
         self._port_of: dict[str, tuple[str, str | None]] = {}  # key -> (port, hop name)
         for name, p in ports.inputs.items():
@@ -130,9 +129,10 @@ class Node:
             else:
                 exprs = [key for _, key in keys] if p.own else [getattr(T, p.topic)(None)]
             wake = (p.wake is True or (p.wake == "lockstep" and not realtime)) and len(exprs) == 1
-            self._subs_of[name] = [bus.subscribe(e, p.msg, latest_only=p.role is Role.LATEST, n_robots=n,
-                                                 capacity=p.capacity, wake=wake) for e in exprs]
-            self.sub[name] = self._subs_of[name][0]
+            # a host's own port: one subscription per robot (the first is where a loop sleeps)
+            subs = [bus.subscribe(e, p.msg, latest_only=p.role is Role.LATEST, n_robots=n,
+                                  capacity=p.capacity, wake=wake) for e in exprs]
+            self.sub[name] = subs[0]
             if p.role is Role.TICK:
                 self._needs[name] = [(key, _owner(p, i)) for i, key in keys]
         self._pub: dict[str, dict[int | None, object]] = {}
@@ -209,22 +209,11 @@ class Node:
             out.append((port, msg))
         return out
 
-    def recv(self, timeout: float | None = None, via: str | None = None,
-             sleep_in: str | None = None) -> list[tuple[str, object]]:
-        """(port, message) of what is deliverable, waiting up to timeout s (``Bus.recv``); via:
-        only that input's (the others wait in their inboxes); sleep_in: the waker input whose
-        channel the loop sleeps in (the one it waits for; default the first waker)."""
-        if via and len(self._subs_of[via]) == 1:
-            return self._ports(self.sub[via].recv(timeout=timeout))
-        if via:
-            return self._ports(self.bus._wait(lambda: self._poll_via(via), timeout, presence=False))
+    def recv(self, timeout: float | None = None, sleep_in: str | None = None) -> list[tuple[str, object]]:
+        """(port, message) of what is deliverable, waiting up to timeout s (``Bus.recv``);
+        sleep_in: the waker input whose channel the loop sleeps in (the one it waits for;
+        default the first waker)."""
         return self._ports(self.bus.recv(timeout=timeout, sleep_in=self.sub[sleep_in] if sleep_in else None))
-
-    def _poll_via(self, via: str) -> list:
-        out = [d for sub in self._subs_of[via] for d in sub.poll()]
-        if len(out) > 1:
-            out.sort(key=lambda d: d.msg.tick)
-        return out
 
     def waiting_for(self, tick: int, *ports: str) -> str | None:
         """The first of ports (none given: every TICK input, in declared order) with a message
@@ -232,8 +221,8 @@ class Node:
         so its sample wakes the loop with no hand-off between threads."""
         return next((p for p in ports or self._needs if self.missing(tick, p)), None)
 
-    def poll(self, via: str | None = None) -> list[tuple[str, object]]:
-        return self._ports(self._poll_via(via) if via else self.bus.poll())
+    def poll(self) -> list[tuple[str, object]]:
+        return self._ports(self.bus.poll())
 
     def stats(self, build: Callable[[], dict], force: bool = False) -> None:
         """<run>/stats/<name>.json: build()'s counters and the bus's, at most once a second."""
@@ -290,14 +279,13 @@ class Node:
 
     def wait(self, tick: int, *ports: str, deadline: float, take: Callable[[list], object],
              among: Iterable[str] | None = None, done: Callable[[], bool] = lambda: False,
-             via: str | None = None, every: tuple[float, Callable[[], object]] | None = None) -> list[str]:
+             every: tuple[float, Callable[[], object]] | None = None) -> list[str]:
         """The lockstep barrier of tick: deliveries go to ``take`` until ``missing`` is empty,
         ``done()`` holds, the bus stops, or ``deadline`` (monotonic s) passes; returns what is
-        still missing. ``via``: take only that input's deliveries meanwhile (the others wait in
-        their inboxes); ``every=(s, fn)``: call fn every s while waiting."""
+        still missing. ``every=(s, fn)``: call fn every s while waiting."""
         next_call = time.monotonic() + every[0] if every else None
         while True:
-            take(self.poll(via))
+            take(self.poll())
             miss = self.missing(tick, *ports, among=among)
             now = time.monotonic()
             if not miss or done() or self.bus.stopping or now > deadline:
@@ -305,8 +293,7 @@ class Node:
             if next_call is not None and now > next_call:
                 every[1]()
                 next_call = now + every[0]
-            take(self.recv(timeout=min(0.05, max(deadline - now, 0.0)), via=via,
-                           sleep_in=None if via else self.waiting_for(tick, *ports)))
+            take(self.recv(timeout=min(0.05, max(deadline - now, 0.0)), sleep_in=self.waiting_for(tick, *ports)))
 
 
 # -- the graph --------------------------------------------------------------------------------

@@ -82,6 +82,11 @@ def robot_service(name: str, i: int | None) -> str:
     return f"{name}-{'*' if i is None else i}"
 
 
+def robot_host(name: str, robots) -> str:
+    """<name>s-<first>-<last>: the process that serves robots first..last (robots_per_process > 1)."""
+    return f"{name}s-{robots[0]}-{robots[-1]}"
+
+
 def driver(i: int | None = None) -> str:
     """driver-<i>, or the pattern driver-* for None."""
     return robot_service(DRIVER, i)

@@ -49,10 +49,17 @@ def encode(host: str, files: dict[str, str]) -> bytes:
     return json.dumps({"host": host, "files": files}).encode()
 
 
-def accept(run_dir: Path, payload: bytes) -> tuple[str, list[str], list[str]]:
-    """Write the files of one reply into run_dir; (host, written, refused with why). A file
-    already there with the same text is left alone; a name outside stats/ and published/,
-    a file that is not JSON or too large, is refused."""
+def _service_of(name: str) -> str:
+    """stats/<service>.json -> service; published/<service>-<pid>.json -> service."""
+    stem = name.split("/", 1)[1][: -len(".json")]
+    return stem.rsplit("-", 1)[0] if name.startswith("published/") else stem
+
+
+def accept(run_dir: Path, payload: bytes, services: set[str]) -> tuple[str, list[str], list[str]]:
+    """Write the files of one reply into run_dir; (host, written, refused with why). Only the
+    files of ``services`` (the ones started elsewhere) are taken: a joined host cannot rewrite
+    the base's own. A file already there with the same text is left alone; a name outside
+    stats/ and published/, a file that is not JSON or too large, is refused."""
     try:
         data = json.loads(payload)
         host, files = str(data["host"]), data["files"]
@@ -64,6 +71,9 @@ def accept(run_dir: Path, payload: bytes) -> tuple[str, list[str], list[str]]:
     for name, text in files.items():
         if not isinstance(name, str) or not _NAME.match(name) or not isinstance(text, str):
             refused.append(f"{name!r}: not stats/<service>.json or published/<service>-<pid>.json")
+            continue
+        if _service_of(name) not in services:
+            refused.append(f"{name}: not a service started elsewhere")
             continue
         if len(text) > MAX_FILE_BYTES:
             refused.append(f"{name}: {len(text)} bytes > {MAX_FILE_BYTES}")

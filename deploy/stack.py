@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.toml_fields import ConfigError, _Reader, read_toml
-from common.topics import robot_service
+from common.topics import robot_host, robot_service
 
 STACK_DIR = Path(__file__).resolve().parent / "stacks"
 
@@ -47,7 +47,8 @@ class ProcessSpec:
         k = self.robots_per_process
         if k == 1:
             return [(robot_service(self.name, i), (i,)) for i in range(n)]
-        return [(f"{self.name}s-{a}-{min(a + k, n) - 1}", tuple(range(a, min(a + k, n)))) for a in range(0, n, k)]
+        hosts = [tuple(range(a, min(a + k, n))) for a in range(0, n, k)]
+        return [(robot_host(self.name, robots), robots) for robots in hosts]
 
     def bus_names(self, n: int) -> list[str]:
         """The names this spec's processes speak as on the bus (tokens): <name>-<i> per robot."""

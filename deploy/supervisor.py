@@ -139,12 +139,14 @@ class Supervisor:
         participants += [o for o in observers if o not in participants]
         heard_by[WORLD] = list(dict.fromkeys([*heard_by.get(WORLD, []), *observers]))
         self.elsewhere: list[str] = []  # --only: the services another host (or a hand) starts
+        self.elsewhere_files: set[str] = set()  # their names in stats/ and published/ (deploy/run_files.py)
         for spec in stack.processes:
             for name, robots in spec.groups(scenario.n):
                 # what it speaks as on the bus: its own name, or (per robot) each robot's
                 tokens = [robot_service(spec.name, i) for i in robots] if spec.per_robot else [name]
                 if only is not None and spec.name not in only and name not in only:
                     self.elsewhere += tokens
+                    self.elsewhere_files.update([*tokens, name])  # the stats and ledgers it may send
                     continue
                 argv = [sys.executable, "-m", spec.module, *common, *spec.args, *extra_args.get(spec.name, [])]
                 if spec.per_robot and spec.robots_per_process == 1:
@@ -366,7 +368,7 @@ class Supervisor:
         for reply in bus.session.get(bus.topics.supervisor_files(), timeout=FILES_WAIT_S):
             if reply.ok is None:
                 continue
-            host, written, refused = accept(self.run_dir, reply.ok.payload.to_bytes())
+            host, written, refused = accept(self.run_dir, reply.ok.payload.to_bytes(), self.elsewhere_files)
             hosts.append(host)
             self.say(f"event=joined_files host={host} written={len(written)} refused={refused}")
         if not hosts:

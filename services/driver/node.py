@@ -19,6 +19,7 @@ the bus's counters and its CPU.
 
 from __future__ import annotations
 
+import argparse
 import os
 import time
 from dataclasses import dataclass, field
@@ -28,7 +29,7 @@ from common.dataflow import In, Node, Out, Ports, Role
 from common.messages import Actuation, Cmd, Odom, State
 from common.node import load_or_exit, node_parser, setup_logging
 from common.stats import DigestChain, StatsFile, Window
-from common.topics import CONTROLLER, DRIVER, WORLD
+from common.topics import CONTROLLER, DRIVER, WORLD, robot_host, validate_service
 from services.driver.core import DriverCore
 
 PORTS = Ports(DRIVER, per_robot=True, inputs={
@@ -65,13 +66,21 @@ class Robot:
 
 
 def robot_list(text: str) -> list[int]:
+    """--robots: distinct indices, comma-separated (argparse shows the message, exit 2)."""
     try:
         out = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise ValueError(f"expected robot indices like 0,1,2, got {text!r}") from None
+        out = []
     if not out or len(set(out)) != len(out):
-        raise ValueError(f"expected distinct robot indices like 0,1,2, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected distinct robot indices like 0,1,2, got {text!r}")
     return out
+
+
+def service_name(text: str) -> str:
+    try:
+        return validate_service(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,12 +88,14 @@ def main(argv: list[str] | None = None) -> int:
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--robot", type=int, help="robot index, 0-based")
     who.add_argument("--robots", type=robot_list, metavar="I,J,..", help="a host of several robots: their indices")
-    p.add_argument("--name", help="a host's process name (default drivers-<first>-<last>)")
+    p.add_argument("--name", type=service_name, help="a host's process name (default drivers-<first>-<last>)")
     p.add_argument("--cmd-timeout", type=int, default=6, help="control periods without a fresh command before braking")
     args = p.parse_args(argv)
     host = args.robots is not None
+    if args.name and not host:
+        p.error("--name names a host of several robots (--robots); a single robot's driver is driver-<i>")
     ids, realtime = (args.robots if host else [args.robot]), args.realtime
-    service = (args.name or f"{DRIVER}s-{ids[0]}-{ids[-1]}") if host else PORTS.name(ids[0])
+    service = (args.name or robot_host(DRIVER, ids)) if host else PORTS.name(ids[0])
     log = setup_logging(service)
     sc = load_or_exit(args, service)
     if bad := [i for i in ids if not 0 <= i < sc.n]:

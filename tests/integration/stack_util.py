@@ -214,3 +214,23 @@ def check_braking(obs: Observer, robot: int, a: int, b: int, alpha: float, dt: f
     if b - a >= t_stop:
         assert rest is not None and rest - a <= t_stop, f"robot {robot} not at rest within {t_stop} ticks: {figures}"
     return figures
+
+
+def kill_mid_run(up: Up, process: str, at_s: float = 5.0, n: int = 4) -> tuple[Observer, int, dict]:
+    """kill -9 of ``process`` once the run's sim time passes at_s, watched by an Observer; waits
+    for its restart and the run's end, then closes both. (observer, the newest tick it had seen
+    at the kill, summary)."""
+    obs = None
+    try:
+        obs = Observer(up, n=n)
+        up.wait_log(r"event=ready service=controller", 60)
+        up.wait_sim_time(at_s)
+        k_kill = max(obs.P)
+        os.kill(up.pid(process), signal.SIGKILL)
+        up.wait_log(rf"event=restart service={re.escape(process)} pid=(\d+)", 30)
+        _, s = up.wait(300)
+    finally:
+        if obs is not None:
+            obs.close()
+        up.close()
+    return obs, k_kill, s

@@ -4,18 +4,20 @@ keys, liveliness token and watchdog; the rest of the stack sees what K single dr
 from __future__ import annotations
 
 import json
-import os
 import re
-import signal
+import subprocess
+import sys
 
 import pytest
 
 from common.scenario import load_scenario
-from tests.integration.stack_util import (
-    Observer,
+
+from .stack_util import (
+    ROOT,
     Up,
     braking_stretches,
     check_braking,
+    kill_mid_run,
     run_up,
     scenario_variant,
 )
@@ -54,18 +56,7 @@ def test_kill_9_of_a_host_brakes_its_robots_and_the_run_recovers(tmp_path):
     reached with no contact."""
     scene = scenario_variant(tmp_path, "paper-s1", dt=0.03, t_max=45.0)
     up = Up(str(scene), "--robots-per-process", "2", out=tmp_path / "run", ns="t-host-kill")
-    obs = None
-    try:
-        obs = Observer(up, n=4)
-        up.wait_log(r"event=ready service=controller", 60)
-        up.wait_sim_time(5.0)
-        os.kill(up.pid("drivers-2-3"), signal.SIGKILL)
-        up.wait_log(r"event=restart service=drivers-2-3 pid=(\d+)", 30)
-        rc, s = up.wait(300)
-    finally:
-        if obs is not None:
-            obs.close()
-        up.close()
+    obs, _, s = kill_mid_run(up, "drivers-2-3")
     assert s["stack"]["services"]["drivers-2-3"]["restarts"] == 1
     assert s["stack"]["services"]["drivers-0-1"]["restarts"] == 0
     assert s["reached"] and not any(s["contacts"].values()), s
@@ -100,11 +91,6 @@ def test_a_live_fault_policy_is_confirmed_by_every_robot_of_a_host(tmp_path):
     """`flexform faults set` mid-run on a stack of two driver hosts: the hosts write their policy
     under each robot's name (the tokens the tool sees), so the tool confirms all of them, and
     the commands' drops are counted."""
-    import subprocess
-    import sys
-
-    from tests.integration.stack_util import ROOT
-
     scene = scenario_variant(tmp_path, "paper-s1", t_max=30.0)  # the tool takes ~1 s: most of the run after it
     run = tmp_path / "run"
     up = Up(str(scene), "--robots-per-process", "2", out=run, ns="t-host-faults")

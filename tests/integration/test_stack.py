@@ -17,11 +17,11 @@ from common.scenario import load_scenario
 
 from .stack_util import (
     ROOT,
-    Observer,
     Up,
     alive,
     braking_stretches,
     check_braking,
+    kill_mid_run,
     report_agreement,
     run_up,
     scenario_variant,
@@ -103,19 +103,7 @@ def test_kill_9_mid_run(tmp_path, victim):
            "t_max": {"tracker": 21.0, "controller": 90.0}.get(victim, 45.0)}
     scene = scenario_variant(tmp_path, "paper-s1", **top)
     up = Up(str(scene), out=tmp_path / "run", ns=f"t-kill-{victim}")
-    obs = None
-    try:
-        obs = Observer(up, n=4)
-        up.wait_log(r"event=ready service=controller", 60)
-        up.wait_sim_time(5.0)
-        k_kill = max(obs.P)
-        os.kill(up.pid(victim), signal.SIGKILL)
-        up.wait_log(rf"event=restart service={victim} pid=(\d+)", 30)
-        rc, s = up.wait(300)
-    finally:
-        if obs is not None:
-            obs.close()
-        up.close()
+    obs, k_kill, s = kill_mid_run(up, victim)
     assert s["stack"]["services"][victim]["restarts"] == 1
     assert not any(s["contacts"].values()) and (s["reached"] or victim == "tracker"), s
     if victim == "tracker":

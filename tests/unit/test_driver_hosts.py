@@ -61,3 +61,18 @@ def test_keys_init_makes_the_hosts_certificates(tmp_path):
     made = sorted(p.stem for p in (tmp_path / "k").glob("driver*.crt"))
     assert made == ["drivers-0-1", "drivers-2-3", "drivers-4-4"]
     check(tmp_path / "k", made)  # raises if one is missing, foreign or unreadable
+
+
+def test_a_drivers_bad_robots_or_name_is_one_line_and_exit_2():
+    import subprocess
+    import sys
+
+    for args, says in ((["--robots", "1,x"], "--robots: expected distinct robot indices"),
+                       (["--robots", "1,1"], "--robots: expected distinct robot indices"),
+                       (["--robots", "0,1", "--name", "a/b"], "--name: service name 'a/b'"),
+                       (["--robot", "1", "--name", "x"], "--name names a host of several robots"),
+                       (["--robots", "0,9"], "robot 9 outside [0, 4)")):
+        r = subprocess.run([sys.executable, "-m", "services.driver", "--scenario", "paper-s1", *args],
+                           capture_output=True, text=True, timeout=60)
+        errors = [ln for ln in r.stderr.splitlines() if "error:" in ln]
+        assert r.returncode == 2 and len(errors) == 1 and says in errors[0], (args, r.stderr)

@@ -31,9 +31,13 @@ def test_accept_writes_new_files_leaves_equal_ones_and_refuses_the_rest(tmp_path
         "logs/world.log": "{}",
         "stats/tracker.json": "not json",
     })
-    host, written, refused = accept(tmp_path, payload)
+    host, written, refused = accept(tmp_path, payload, {"world", "driver-0", "tracker"})
     assert host == "robot_host-7"
     assert written == ["stats/driver-0.json", "published/world-11.json"]
     assert len(refused) == 4 and not (tmp_path.parent / "x.json").exists()
+    # a joined host cannot rewrite the files of a service it did not run
+    _, written, refused = accept(tmp_path, encode("h", {"stats/controller.json": "{}",
+                                                        "published/controller-5.json": "{}"}), {"world"})
+    assert written == [] and len(refused) == 2 and not (tmp_path / "stats" / "controller.json").exists()
     assert json.loads((tmp_path / "stats" / "driver-0.json").read_text()) == {"service": "driver-0"}
-    assert accept(tmp_path, b"not json")[2] and accept(tmp_path, b'{"host": "h", "files": []}')[2]
+    assert accept(tmp_path, b"not json", set())[2] and accept(tmp_path, b'{"host": "h", "files": []}', set())[2]
